@@ -1,0 +1,49 @@
+"""Every Zenoh key expression of a fleet, under one per-run prefix (the only place they are named).
+
+Relative keys double as the MCAP channel topics: a recording has one channel per key pattern
+(e.g. ``robot/*/packet``), whether it was written by ``fleet sim`` or recorded off Zenoh.
+"""
+from __future__ import annotations
+
+# relative key patterns (MCAP topics)
+PACKET = "robot/*/packet"        # robot -> relay: the step-5 broadcast (robot_agent.packet codec)
+INBOX = "robot/*/inbox"          # relay -> robot: a delivered packet (same bytes)
+COMMAND = "robot/*/cmd"          # robot -> world: the input to execute this tick
+DECISION = "robot/*/decision"    # robot -> recorder: what the controller and shield decided
+POSES = "world/poses"            # world -> all: sensed poses at the start of a tick
+TICK = "world/tick"              # world -> all: the clock
+EVENT = "world/event"            # world -> all: invariant violations and contacts
+DELIVERY = "relay/delivery"      # relay -> recorder: per tick, the fate of every packet
+NETEM_SET = "netem/set"          # CLI -> relay: change loss settings
+NETEM_STATE = "netem/state"      # relay -> all: loss settings in force (on every change)
+CONTROL = "fleet/control"        # supervisor -> all: stop
+SUMMARY = "fleet/summary"        # supervisor/sim -> recorder: the run's summary
+ALIVE = "alive/*"                # liveliness tokens: alive/<component>
+
+TOPICS = (PACKET, INBOX, COMMAND, DECISION, POSES, TICK, EVENT, DELIVERY, NETEM_SET, NETEM_STATE,
+          CONTROL, SUMMARY)
+
+
+def robot_key(pattern: str, robot: int) -> str:
+    """``robot/*/packet`` -> ``robot/3/packet``."""
+    return pattern.replace("*", str(robot), 1)
+
+
+def full(prefix: str, key: str) -> str:
+    """The absolute key expression ``<prefix>/<key>``."""
+    return f"{prefix.rstrip('/')}/{key}"
+
+
+def topic_of(prefix: str, key: str) -> str:
+    """The MCAP topic (key pattern) a concrete absolute key belongs to."""
+    rel = key[len(prefix.rstrip('/')) + 1:] if key.startswith(prefix) else key
+    parts = rel.split("/")
+    if len(parts) == 3 and parts[0] == "robot":
+        return f"robot/*/{parts[2]}"
+    if parts[0] == "alive":
+        return ALIVE
+    return rel
+
+
+def alive(component: str) -> str:
+    return f"alive/{component}"

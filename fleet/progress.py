@@ -1,0 +1,32 @@
+"""A dependency-free progress bar on stderr: ticks, robots arrived, packets dropped, overrides."""
+from __future__ import annotations
+
+import sys
+from typing import TextIO
+
+
+class Progress:
+    """Redraws one status line; silent unless the stream is a terminal or ``force`` is set."""
+
+    def __init__(self, total: int, robots: int, stream: TextIO | None = None, force: bool = False,
+                 width: int = 30) -> None:
+        self.total, self.robots, self.width = max(1, total), robots, width
+        self.stream = stream or sys.stderr
+        self.enabled = force or self.stream.isatty()
+        self._last = ""
+
+    def update(self, tick: int, arrived: int, dropped: int, overrides: int) -> None:
+        if not self.enabled:
+            return
+        n = min(self.width, self.width * tick // self.total)
+        line = (f"\r[{'#' * n}{'.' * (self.width - n)}] tick {tick}/{self.total}  "
+                f"arrived {arrived}/{self.robots}  dropped {dropped}  overrides {overrides}")
+        if line != self._last:
+            self.stream.write(line)
+            self.stream.flush()
+            self._last = line
+
+    def close(self) -> None:
+        if self.enabled and self._last:
+            self.stream.write("\n")
+            self.stream.flush()

@@ -1,0 +1,1 @@
+"""Network emulation: per-link loss models (:mod:`netem.loss`) and the drop-injecting relay."""

@@ -1,0 +1,123 @@
+"""Per-directed-link packet loss models, shared by ``fleet sim`` and the relay process.
+
+Models follow Linux netem: Bernoulli loss (``loss random P``), the Gilbert-Elliott model with
+netem's parameters ``p r 1-h 1-k`` (``loss gemodel``), a fixed delay with uniform jitter (a packet
+delayed past the tick deadline is lost to its receiver) and duplication.  Every link draws from
+its own seeded stream, exactly four numbers per offered packet whatever the settings, so a run is
+reproducible from its seed and the same decisions come out of the in-process simulation and the
+relay, even when rates are changed mid-run.
+"""
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass, field, replace
+
+
+@dataclass(frozen=True)
+class LinkSpec:
+    """Loss settings of one directed link; validated on construction (ValueError names the field)."""
+
+    drop: float = 0.0                       # Bernoulli loss probability
+    ge: tuple[float, float, float, float] | None = None  # Gilbert-Elliott (p, r, 1-h, 1-k)
+    delay_s: float = 0.0                    # fixed one-way delay
+    jitter_s: float = 0.0                   # uniform extra delay in [0, jitter_s]
+    duplicate: float = 0.0                  # probability of a second copy
+
+    def __post_init__(self) -> None:
+        for name in ("drop", "duplicate"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {v}")
+        for name in ("delay_s", "jitter_s"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.ge is not None:
+            if len(self.ge) != 4 or not all(0.0 <= v <= 1.0 for v in self.ge):
+                raise ValueError(f"ge must be four probabilities (p, r, 1-h, 1-k), got {self.ge}")
+
+    def describe(self) -> str:
+        parts = [f"ge={','.join(map(str, self.ge))}" if self.ge else f"drop={self.drop:g}"]
+        if self.delay_s or self.jitter_s:
+            parts.append(f"delay={self.delay_s:g}+{self.jitter_s:g}s")
+        if self.duplicate:
+            parts.append(f"dup={self.duplicate:g}")
+        return " ".join(parts)
+
+    def to_dict(self) -> dict:
+        return {"drop": self.drop, "ge": list(self.ge) if self.ge else None, "delay_s": self.delay_s,
+                "jitter_s": self.jitter_s, "duplicate": self.duplicate}
+
+    @staticmethod
+    def from_dict(d: dict) -> "LinkSpec":
+        ge = d.get("ge")
+        return LinkSpec(float(d.get("drop", 0.0)), tuple(float(v) for v in ge) if ge else None,
+                        float(d.get("delay_s", 0.0)), float(d.get("jitter_s", 0.0)),
+                        float(d.get("duplicate", 0.0)))
+
+
+@dataclass(frozen=True)
+class Delivery:
+    """The fate of one offered packet: ``copies`` delivered (0 = lost), after ``delay_s``."""
+
+    copies: int
+    delay_s: float
+    reason: str  # '' delivered, 'loss', 'late'
+
+
+@dataclass
+class _Link:
+    rng: random.Random
+    bad: bool = False
+
+
+@dataclass
+class LossNetwork:
+    """All directed links of a fleet: a default spec, per-link overrides, one stream per link."""
+
+    seed: int
+    default: LinkSpec = field(default_factory=LinkSpec)
+    overrides: dict[tuple[int, int], LinkSpec] = field(default_factory=dict)
+    deadline_s: float | None = None
+    _links: dict[tuple[int, int], _Link] = field(default_factory=dict, repr=False)
+
+    def spec(self, sender: int, receiver: int) -> LinkSpec:
+        return self.overrides.get((sender, receiver), self.default)
+
+    def set_default(self, spec: LinkSpec) -> None:
+        """Change every link without an override (takes effect for the next decision)."""
+        self.default = spec
+
+    def set_link(self, sender: int, receiver: int, spec: LinkSpec | None) -> None:
+        """Override one directed link; ``None`` removes the override."""
+        if spec is None:
+            self.overrides.pop((sender, receiver), None)
+        else:
+            self.overrides[(sender, receiver)] = spec
+
+    def decide(self, sender: int, receiver: int) -> Delivery:
+        """Draw the fate of the next packet on ``sender -> receiver``."""
+        link = self._links.get((sender, receiver))
+        if link is None:
+            link = self._links[(sender, receiver)] = _Link(random.Random(f"netem:{self.seed}:{sender}:{receiver}"))
+        spec = self.spec(sender, receiver)
+        u_loss, u_state, u_delay, u_dup = (link.rng.random() for _ in range(4))
+        if spec.ge is not None:
+            p, r, one_minus_h, one_minus_k = spec.ge
+            lost = u_loss < (one_minus_h if link.bad else one_minus_k)
+            link.bad = (u_state >= r) if link.bad else (u_state < p)
+        else:
+            lost = u_loss < spec.drop
+        delay = spec.delay_s + spec.jitter_s * u_delay
+        if lost:
+            return Delivery(0, delay, "loss")
+        if self.deadline_s is not None and delay > self.deadline_s:
+            return Delivery(0, delay, "late")
+        return Delivery(2 if u_dup < spec.duplicate else 1, delay, "")
+
+    def describe(self) -> dict:
+        return {"default": self.default.to_dict(),
+                "links": {f"{s}:{r}": v.to_dict() for (s, r), v in sorted(self.overrides.items())}}
+
+
+def bernoulli(p: float) -> LinkSpec:
+    return replace(LinkSpec(), drop=p)
