@@ -36,7 +36,8 @@ def full(prefix: str, key: str) -> str:
 
 def topic_of(prefix: str, key: str) -> str:
     """The MCAP topic (key pattern) a concrete absolute key belongs to."""
-    rel = key[len(prefix.rstrip('/')) + 1:] if key.startswith(prefix) else key
+    base = prefix.rstrip("/")
+    rel = key[len(base) + 1:] if base and key.startswith(base + "/") else key
     parts = rel.split("/")
     if len(parts) == 3 and parts[0] == "robot":
         return f"robot/*/{parts[2]}"
@@ -47,3 +48,42 @@ def topic_of(prefix: str, key: str) -> str:
 
 def alive(component: str) -> str:
     return f"alive/{component}"
+
+
+# --- recordings (appended by the recording helper) -------------------------------------------
+FOXGLOVE = "foxglove/*"          # derived, JSON-encoded Foxglove channels (recordings.foxglove)
+RECORDER = "recorder"            # the recorder's component name: liveliness token alive/recorder
+
+
+def pattern_of(rel: str) -> str:
+    """The MCAP topic (key pattern) of a *relative* key: ``robot/3/packet`` -> ``robot/*/packet``.
+
+    Unlike :func:`topic_of` it takes no prefix, so a relative key is never shortened.
+    """
+    parts = rel.split("/")
+    if len(parts) == 3 and parts[0] == "robot":
+        return f"robot/*/{parts[2]}"
+    if parts[0] == "alive":
+        return ALIVE
+    return rel
+
+
+def strip_prefix(prefix: str, key: str) -> str | None:
+    """``<prefix>/world/tick`` -> ``world/tick``; ``None`` when ``key`` is not under ``prefix``."""
+    p = prefix.strip("/")
+    if not p:
+        return key
+    return key[len(p) + 1:] if key.startswith(p + "/") else None
+
+# --- multi-process runtime (issue 3) ---
+DELIVERED = "robot/*/delivered"  # relay -> robot: the packets delivered to it (protocol.Inbox)
+WITHHELD = "robot/*/withheld"    # robot -> relay: no packet this tick (its motion did not happen)
+DIGEST = "robot/*/digest"        # robot -> world: joint-state digest for cycle detection (alpha)
+STATUS = "world/status"          # world -> supervisor: per-tick progress (protocol.Status)
+
+RUNTIME_TOPICS = (DELIVERED, WITHHELD, DIGEST, STATUS)
+
+
+def robot_alive(robot: int) -> str:
+    """The liveliness token of one robot process: ``alive/robot-<id>``."""
+    return alive(f"robot-{robot}")

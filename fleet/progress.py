@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import sys
+import time
 from typing import TextIO
 
 
@@ -14,10 +15,15 @@ class Progress:
         self.stream = stream or sys.stderr
         self.enabled = force or self.stream.isatty()
         self._last = ""
+        self._drawn_at = 0.0
 
     def update(self, tick: int, arrived: int, dropped: int, overrides: int) -> None:
         if not self.enabled:
             return
+        now = time.monotonic()
+        if now - self._drawn_at < 0.1 and tick < self.total:
+            return  # redraw at most ten times a second
+        self._drawn_at = now
         n = min(self.width, self.width * tick // self.total)
         line = (f"\r[{'#' * n}{'.' * (self.width - n)}] tick {tick}/{self.total}  "
                 f"arrived {arrived}/{self.robots}  dropped {dropped}  overrides {overrides}")

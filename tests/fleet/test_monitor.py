@@ -1,0 +1,49 @@
+"""The online invariant monitor detects each kind of violation, and a broken shield exits 3."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import fleet.sim
+from fleet.cli import main
+from fleet.monitor import check_tick
+from robot_agent.abstraction import intended
+from robot_agent.packet import Packet
+
+
+def kinds(**kw) -> list[str]:
+    base = dict(tick=4, before={1: (0, 0), 2: (2, 0)}, after={1: (0, 0), 2: (2, 0)},
+                announced={1: (0, 0), 2: (2, 0)}, complete={1: True, 2: True}, sent_prev={})
+    base.update(kw)
+    return [v.kind for v in check_tick(**base)]
+
+
+def test_clean_tick_has_no_violation() -> None:
+    assert kinds(after={1: (1, 0), 2: (2, 0)}, announced={1: (1, 0), 2: (2, 0)}) == []
+
+
+def test_each_violation_kind() -> None:
+    assert "two robots in one cell" in kinds(after={1: (1, 0), 2: (1, 0)}, announced={1: (1, 0), 2: (1, 0)})
+    assert "swap" in kinds(before={1: (0, 0), 2: (1, 0)}, after={1: (1, 0), 2: (0, 0)},
+                           announced={1: (1, 0), 2: (0, 0)})
+    assert kinds(after={1: (1, 0), 2: (2, 0)}, announced={1: (1, 0), 2: (2, 0)},
+                 complete={1: False, 2: True}) == ["translation with an incomplete inbox"]
+    assert kinds(after={1: (1, 0), 2: (2, 0)}) == ["entered a cell it had not announced"]
+    blocked = {2: Packet(2, 3, 3, (2, 0), 0, (2, 0), ((1, 0), (2, 0)))}
+    assert kinds(after={1: (1, 0), 2: (2, 0)}, announced={1: (1, 0), 2: (2, 0)},
+                 sent_prev=blocked) == ["entered a cell blocked by another robot"]
+
+
+def test_a_shield_that_lets_everything_through_is_caught_and_exits_3(monkeypatch, capsys) -> None:
+    real_step = fleet.sim.step
+
+    def reckless(cfg, state, inbox, sensed, rng):
+        res = real_step(cfg, state, inbox, sensed, rng)
+        u = res.controller_input
+        if u.is_translation and cfg.grid.is_free(intended(sensed, u)[0]):
+            nxt = intended(sensed, u)
+            return replace(res, applied=u, state=replace(res.state, cell=nxt[0], heading=nxt[1]))
+        return res
+
+    monkeypatch.setattr(fleet.sim, "step", reckless)
+    assert main(["sim", "--scenario", "paper-n3", "--max-ticks", "60"]) == 3
+    assert "VIOLATION" in capsys.readouterr().out

@@ -1,0 +1,453 @@
+"""The world process: the fleet's clock, its physics (or ideal motion) and its safety monitor.
+
+``python -m world_sim --connect ENDPOINT --prefix P [--scenario ...] [--world physics|kinematic]``
+(also ``fleet world``).  It waits until every robot and the relay are live (liveliness tokens),
+then runs ticks:
+
+* publish ``Poses(k)`` (the poses sensed at the start of tick k) and ``Tick(k)``;
+* collect every robot's ``Decision(k)`` and ``Command(k)`` (lock-step: all of them; realtime: those
+  in before the command deadline, half a tick; a robot that misses it stays put);
+* execute the commands in the world (:func:`world_sim.model.make_world`) and publish the end
+  poses at once as ``Poses(k+1)``, so the robots can confirm their motion and announce;
+* check the tick with :func:`fleet.monitor.check_tick` (DESIGN.md section 3 invariants) and the
+  physical checks of the world (centre distance >= 2 r_d, contacts, relation R); every violation
+  is an ``Event``;
+* lock-step: wait for the relay's ``Delivery(k)`` before tick k+1 starts, so a run is
+  reproducible from its seed; realtime: wait for the wall clock.
+
+The run ends as ``fleet sim`` ends it (every robot arrived; a repeated joint state under shield
+alpha and deterministic loss, from the robots' ``Digest`` messages; ``--max-ticks``), or on
+``Control(stop)``; the world then publishes ``Summary`` and ``Control(stop)`` and exits with the
+``fleet sim`` status (0 all arrived, 1 not all arrived, 3 an invariant was violated).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import queue
+import statistics
+import sys
+import time
+
+from fleet import keys, protocol
+from fleet.cmd_sim import print_summary
+from fleet.component import (Bus, StopFlag, add_connection_args, die_with_parent, open_bus,
+                             run_component, setup_logging)
+from fleet.errors import UserError
+from fleet.monitor import Violation, check_tick
+from fleet.options import add_scenario_args, scenario_from_args
+from fleet.scenario import Scenario
+from fleet.sim import STUCK_TICKS, SimResult, default_max_ticks, robot_configs
+from netem.settings import deterministic
+from robot_agent.abstraction import Input, State
+from robot_agent.grid import heading_angle
+from robot_agent.packet import Packet
+from robot_agent.step import ALPHA
+from world_sim.model import World, WorldTickReport, make_world
+
+log = logging.getLogger("world")
+POLL_S = 0.2
+CMD_FRACTION = 0.5  # realtime: commands must arrive within this fraction of a tick
+
+
+class RunAborted(Exception):
+    """The run cannot go on (a component vanished or stalled); the message says which."""
+
+
+def percentile(xs: list[float], q: float) -> float | None:
+    if not xs:
+        return None
+    s = sorted(xs)
+    return s[min(len(s) - 1, int(math.ceil(q * len(s))) - 1)]
+
+
+class WorldProcess:
+    """One run of the world loop; :meth:`run` returns the summary dict."""
+
+    def __init__(self, bus: Bus, sc: Scenario, shield: str, world: World, kind: str, seed: int,
+                 realtime: bool, tick_s: float, max_ticks: int, wait_for: tuple[str, ...],
+                 stop: StopFlag, ready_timeout: float, stall_timeout: float) -> None:
+        self.bus, self.sc, self.shield, self.world, self.kind = bus, sc, shield, world, kind
+        self.realtime, self.tick_s, self.max_ticks, self.stop = realtime, tick_s, max_ticks, stop
+        self.ready_timeout, self.stall_timeout = ready_timeout, stall_timeout
+        self.roster = sc.roster
+        self.cfgs = robot_configs(sc, shield)
+        self.required = tuple(f"robot-{i}" for i in self.roster) + ("relay",) + tuple(wait_for)
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self.alive: set[str] = set()
+        self.cmds: dict[int, dict[int, int]] = {}
+        self.decisions: dict[int, dict[int, protocol.Decision]] = {}
+        self.digests: dict[int, dict[int, int]] = {}
+        self.delivered: set[int] = set()
+        self.settings: dict | None = None
+        self.det = False
+        self.seen: set[tuple[int, ...]] = set()
+        self.stopped = ""
+        res = self.result = SimResult(sc.name, len(sc.robots), shield, 0.0, seed,
+                                      arrival_tick={i: None for i in self.roster},
+                                      paths={r.robot_id: [r.start] for r in sc.robots})
+        res.arrived = [False] * len(self.roster)
+        self.states: dict[int, State] = {r.robot_id: (r.start, r.heading) for r in sc.robots}
+        self.still = {i: 0 for i in self.roster}
+        self.prev_decisions: dict[int, protocol.Decision] = {}
+        self.min_distance = math.inf
+        self.withheld = 0
+        self.latency: list[float] = []
+        self.sim_time = 0.0
+        self.end = ""
+        self._started = False
+        for k in (keys.POSES, keys.TICK, keys.EVENT, keys.STATUS, keys.SUMMARY, keys.CONTROL):
+            bus.publisher(k)
+        put = self.q.put
+        bus.subscribe(keys.COMMAND, lambda k, b: put(("cmd", b)))
+        bus.subscribe(keys.DECISION, lambda k, b: put(("decision", b)))
+        if shield == ALPHA:
+            bus.subscribe(keys.DIGEST, lambda k, b: put(("digest", b)))
+        bus.subscribe(keys.DELIVERY, lambda k, b: put(("delivery", b)))
+        bus.subscribe(keys.NETEM_STATE, lambda k, b: put(("netem", b)))
+        bus.subscribe(keys.CONTROL, lambda k, b: put(("control", b)))
+        bus.watch_alive(lambda name, up: put(("alive", (name, up))))
+        bus.announce()
+
+    # -- messages ----------------------------------------------------------------------------
+    def _pump(self, timeout: float) -> bool:
+        """Handle one queued message (waiting up to ``timeout``); False when none came."""
+        try:
+            kind, data = self.q.get(timeout=max(0.0, timeout))
+        except queue.Empty:
+            return False
+        if kind == "alive":
+            name, up = data
+            if up:
+                self.alive.add(name)
+            else:
+                self.alive.discard(name)
+                if name in self.required and self._started and not self.end:
+                    self.stopped = self.stopped or f"aborted: {name} went away"
+            return True
+        try:
+            msg = protocol.decode(data)
+        except protocol.MessageError as exc:
+            log.warning("world: undecodable %s message: %s", kind, exc)
+            return True
+        if kind == "cmd" and isinstance(msg, protocol.Command):
+            self.cmds.setdefault(msg.tick, {})[msg.robot] = msg.input
+        elif kind == "decision" and isinstance(msg, protocol.Decision):
+            self.decisions.setdefault(msg.tick, {})[msg.robot] = msg
+        elif kind == "digest" and isinstance(msg, protocol.Digest):
+            self.digests.setdefault(msg.tick, {})[msg.robot] = msg.digest
+        elif kind == "delivery" and isinstance(msg, protocol.Delivery):
+            self._count_delivery(msg)
+        elif kind == "netem" and isinstance(msg, protocol.NetemState):
+            self._on_netem(msg)
+        elif kind == "control" and isinstance(msg, protocol.Control) and msg.command == "stop":
+            self.stopped = self.stopped or "stopped"
+        return True
+
+    def _count_delivery(self, msg: protocol.Delivery) -> None:
+        res = self.result
+        for _, _, copies, reason in msg.links:
+            if reason == "withheld":
+                self.withheld += 1
+                continue
+            res.packets_sent += 1
+            res.packets_dropped += copies == 0
+        self.delivered.add(msg.tick)
+
+    def _on_netem(self, msg: protocol.NetemState) -> None:
+        if self.settings is None:
+            d = msg.settings.get("default", {})
+            self.result.drop = float("nan") if d.get("ge") else float(d.get("drop", 0.0))
+        elif msg.settings != self.settings:
+            self.seen.clear()  # a new loss regime: earlier joint states prove nothing
+        self.settings = msg.settings
+        self.det = self.shield == ALPHA and not self.realtime and deterministic(msg.settings)
+
+    # -- waiting -----------------------------------------------------------------------------
+    def _wait(self, done, what, timeout: float | None) -> bool:
+        """Pump messages until ``done()``; False on stop; RunAborted after ``timeout`` idle s."""
+        last = time.monotonic()
+        while not done():
+            if self.stop.is_set() or self.stopped:
+                return False
+            if self._pump(POLL_S):
+                last = time.monotonic()
+            elif timeout is not None and time.monotonic() - last > timeout:
+                raise RunAborted(f"no progress for {timeout:g} s waiting for {what()}")
+        return True
+
+    def wait_ready(self) -> bool:
+        def missing() -> str:
+            return ", ".join(c for c in self.required if c not in self.alive)
+        t0 = time.monotonic()
+        while any(c not in self.alive for c in self.required):
+            if self.stop.is_set() or self.stopped:
+                return False
+            self._pump(POLL_S)
+            if time.monotonic() - t0 > self.ready_timeout:
+                raise RunAborted(f"timed out after {self.ready_timeout:g} s waiting for {missing()}")
+        self._started = True
+        return True
+
+    def _missing(self, k: int) -> str:
+        need = [f"robot-{i} command" for i in self.roster if i not in self.cmds.get(k, {})]
+        need += [f"robot-{i} decision" for i in self.roster if i not in self.decisions.get(k, {})]
+        if self._need_digest(k):
+            need += [f"robot-{i} digest" for i in self.roster if i not in self.digests.get(k, {})]
+        return f"tick {k}: " + ", ".join(need) if need else f"tick {k}: relay delivery"
+
+    def _need_digest(self, k: int) -> bool:
+        return self.shield == ALPHA and k > 0 and not self.realtime
+
+    def _have_all(self, k: int) -> bool:
+        n = len(self.roster)
+        return (len(self.cmds.get(k, ())) == n and len(self.decisions.get(k, ())) == n
+                and (not self._need_digest(k) or len(self.digests.get(k, ())) == n))
+
+    # -- the loop ----------------------------------------------------------------------------
+    def _publish_start(self, k: int) -> None:
+        self.bus.put(keys.TICK, protocol.encode(protocol.Tick(k, self.sim_time)))
+
+    def _poses_msg(self, k: int, poses: dict, cells: dict[int, State]) -> protocol.Poses:
+        rows = tuple((i, float(poses[i][0]), float(poses[i][1]), float(poses[i][2]),
+                      cells[i][0][0], cells[i][0][1], cells[i][1]) for i in self.roster)
+        return protocol.Poses(k, rows, self.sim_time)
+
+    def run(self) -> dict:
+        t_wall = time.monotonic()
+        k = 0
+        try:
+            if not self.wait_ready():
+                return self._finish(0, t_wall)
+            poses = self.world.poses()
+            self.bus.put(keys.POSES, protocol.encode(self._poses_msg(0, poses, self.states)))
+            self._publish_start(0)
+            t_tick = time.monotonic()
+            while True:
+                if self.realtime:
+                    deadline = t_tick + CMD_FRACTION * self.tick_s
+                    while not self._have_all(k) and not (self.stop.is_set() or self.stopped):
+                        if not self._pump(deadline - time.monotonic()) and time.monotonic() >= deadline:
+                            break
+                    if self.stop.is_set() or self.stopped:
+                        break
+                elif not self._wait(lambda: self._have_all(k), lambda: self._missing(k),
+                                    self.stall_timeout):
+                    break
+                self.latency.append(time.monotonic() - t_tick)
+                if self._cycle(k):
+                    break
+                self._execute(k)
+                k += 1
+                self.result.ticks = k
+                if self.result.all_arrived or k >= self.max_ticks:
+                    self.end = "arrived" if self.result.all_arrived else "max-ticks"
+                    if not self.realtime:  # let the last packets' fate be counted
+                        self._wait(lambda: k - 1 in self.delivered, lambda: self._missing(k - 1),
+                                   self.stall_timeout)
+                    break
+                if self.realtime:
+                    t_next = t_tick + self.tick_s
+                    while time.monotonic() < t_next and not (self.stop.is_set() or self.stopped):
+                        self._pump(t_next - time.monotonic())
+                    if self.stop.is_set() or self.stopped:
+                        break
+                    t_tick = max(t_next, time.monotonic())  # behind: restart the clock
+                else:
+                    if not self._wait(lambda: k - 1 in self.delivered, lambda: self._missing(k - 1),
+                                      self.stall_timeout):
+                        break
+                    t_tick = time.monotonic()
+                self._publish_start(k)
+                self._forget(k)
+        except RunAborted as exc:
+            self.stopped = f"aborted: {exc}"
+            log.error("world: %s", exc)
+        return self._finish(k, t_wall)
+
+    def _forget(self, k: int) -> None:
+        for d in (self.cmds, self.decisions, self.digests):
+            for t in [t for t in d if t < k - 1]:
+                del d[t]
+
+    def _cycle(self, k: int) -> bool:
+        """``fleet sim``'s rule: under deterministic settings a repeated joint state is a deadlock."""
+        if not (self.det and k > 0):
+            return False
+        joint = tuple(self.digests[k][i] for i in self.roster)
+        if joint in self.seen:
+            self.result.cycle = self.result.deadlock = True
+            self.end = "deadlock"
+            return True
+        self.seen.add(joint)
+        return False
+
+    def _execute(self, k: int) -> None:
+        res, grid = self.result, self.sc.grid
+        cmds = self.cmds.get(k, {})
+        decs = self.decisions.get(k, {})
+        commands = {i: Input(cmds[i]) for i in self.roster if i in cmds and i in decs}
+        report = self.world.execute(commands)
+        self.sim_time = report.sim_time_s
+        before = {i: s[0] for i, s in self.states.items()}
+        after_states = self._sensed_states(report)
+        self.bus.put(keys.POSES, protocol.encode(self._poses_msg(k + 1, report.poses, after_states)))
+        after = {i: s[0] for i, s in after_states.items()}
+        announced = {i: (self.prev_decisions[i].next_cell if i in self.prev_decisions else None)
+                     for i in self.roster}
+        complete = {i: (i in decs and not decs[i].dropout) for i in self.roster}
+        sent_prev = {i: Packet(i, k - 1, 0, d.cell, d.heading, d.next_cell, d.blocked)
+                     for i, d in self.prev_decisions.items()}
+        found = check_tick(k, before, after, announced, complete, sent_prev)
+        found += self._physical(k, report, after_states)
+        for v in found:
+            res.violations.append(v)
+            self.bus.put(keys.EVENT, protocol.encode(protocol.Event(k, v.kind, v.robots, v.cells)))
+        for i in self.roster:
+            d = decs.get(i)
+            if d is not None:
+                res.shield_overrides += d.overridden
+                res.avoidance_trajectories += d.event in ("avoidance", "yield")
+            moved = after[i] != before[i]
+            self.still[i] = 0 if moved else self.still[i] + 1
+            if moved:
+                res.paths[i].append(after[i])
+            at_goal = self.cfgs[i].controller.at_goal(after_states[i])
+            if at_goal and res.arrival_tick[i] is None:
+                res.arrival_tick[i] = k + 1
+            elif not at_goal:
+                res.arrival_tick[i] = None
+        res.arrived = [res.arrival_tick[i] is not None for i in self.roster]
+        self.states = after_states
+        self.prev_decisions = decs
+        self.min_distance = min(self.min_distance, report.min_distance_m)
+        self.bus.put(keys.STATUS, protocol.encode(protocol.Status(
+            k + 1, sum(res.arrived), res.packets_dropped, res.shield_overrides,
+            self.min_distance if math.isfinite(self.min_distance) else -1.0)))
+
+    def _sensed_states(self, report: WorldTickReport) -> dict[int, State]:
+        """The abstract state of every pose: R's state, else the nearest cell and quarter turn."""
+        out = {}
+        for i in self.roster:
+            s = report.cells.get(i)
+            if s is None:
+                x, y, th = report.poses[i]
+                s = (self.sc.grid.cell_of(x, y), int(round(th / (math.pi / 2))) % 4)
+            out[i] = s
+        return out
+
+    def _physical(self, k: int, report: WorldTickReport, states: dict[int, State]) -> list[Violation]:
+        out = []
+        if report.min_distance_m < 2 * self.sc.r_d:
+            out.append(Violation(k, f"centre distance {report.min_distance_m:.4f} m below 2 r_d", (), ()))
+        for a, b in report.robot_contacts:
+            out.append(Violation(k, "robot contact", (a, b), (states[a][0], states[b][0])))
+        for i in report.wall_contacts:
+            out.append(Violation(k, "wall contact", (i,), (states[i][0],)))
+        bad = set(report.relation_violations) | {i for i, s in report.cells.items() if s is None}
+        for i in sorted(bad):
+            out.append(Violation(k, "pose out of relation R with its cell", (i,), (states[i][0],)))
+        return out
+
+    def _finish(self, k: int, t_wall: float) -> dict:
+        res = self.result
+        res.ticks = k
+        if not res.all_arrived and not res.deadlock:
+            waiting = [i for i, a in zip(self.roster, res.arrived) if not a]
+            res.deadlock = k > 0 and all(self.still[i] >= STUCK_TICKS for i in waiting)
+        if self.stopped and not self.end:
+            self.end = self.stopped
+        wall = time.monotonic() - t_wall
+        s = res.summary()
+        s.update({
+            "min_distance_m": self.min_distance if math.isfinite(self.min_distance) else None,
+            "world": self.kind, "realtime": self.realtime, "tick_s": self.tick_s,
+            "end": self.end or "stopped", "cycle": res.cycle, "packets_withheld": self.withheld,
+            "paths": {str(i): [list(c) for c in p] for i, p in res.paths.items()},
+            "sim_time_s": self.sim_time, "wall_s": round(wall, 4),
+            "ticks_per_s": round(k / wall, 2) if wall > 0 else None,
+            "decision_latency_ms": {
+                "median": round(1e3 * statistics.median(self.latency), 3) if self.latency else None,
+                "p99": round(1e3 * percentile(self.latency, 0.99), 3) if self.latency else None},
+        })
+        try:
+            self.bus.put(keys.SUMMARY, protocol.encode(protocol.Summary(s)))
+            self.bus.put(keys.CONTROL, protocol.encode(protocol.Control("stop")))
+        except Exception as exc:  # the router is gone: the summary still goes to stdout
+            log.error("world: cannot publish the summary: %s", exc)
+        return s
+
+
+def exit_status(summary: dict) -> int:
+    """The ``fleet sim`` statuses: 3 an invariant was violated, 0 all arrived, else 1."""
+    if summary["collisions"]:
+        return 3
+    return 0 if summary["all_arrived"] else 1
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--world", choices=("physics", "kinematic"), default="physics",
+                   help="PyBullet physics (default) or ideal motion")
+    p.add_argument("--gui", action="store_true", help="open the PyBullet GUI (needs a display)")
+    p.add_argument("--realtime", action="store_true", help="ticks follow the wall clock")
+    p.add_argument("--tick-s", type=float, default=1.0, metavar="S",
+                   help="tick length (simulated; wall clock with --realtime; default 1 s)")
+    p.add_argument("--wait-for", action="append", default=[], metavar="COMPONENT",
+                   help="also wait for this liveliness token (e.g. recorder, supervisor)")
+    p.add_argument("--ready-timeout", type=float, default=60.0, metavar="S",
+                   help="give up when the fleet is not live after this long (default 60 s)")
+    p.add_argument("--stall-timeout", type=float, default=60.0, metavar="S",
+                   help="lock-step: abort when a tick makes no progress for this long")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    add_scenario_args(p)
+    add_connection_args(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    die_with_parent()
+    setup_logging(args.log_level, "world")
+    if not args.tick_s > 0:
+        raise UserError("--tick-s", "must be positive")
+    sc = scenario_from_args(args)
+    max_ticks = args.max_ticks if args.max_ticks is not None else default_max_ticks(sc)
+    if max_ticks < 1:
+        raise UserError("--max-ticks", "must be at least 1")
+    stop = StopFlag().install()
+    world = make_world(args.world, sc.grid, {r.robot_id: (r.start, r.heading) for r in sc.robots},
+                       sc.r_d, sc.e, tick_s=args.tick_s, gui=args.gui)
+    try:
+        bus = open_bus(args, "world")
+        try:
+            proc = WorldProcess(bus, sc, args.shield, world, args.world, args.seed, args.realtime,
+                                args.tick_s, max_ticks, tuple(args.wait_for), stop,
+                                args.ready_timeout, args.stall_timeout)
+            summary = proc.run()
+        finally:
+            bus.close()
+    finally:
+        world.close()
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print_summary(summary, sys.stdout)
+        print(f"  min centre distance {summary['min_distance_m']} m; ended: {summary['end']}")
+    if summary["end"].startswith("aborted"):
+        print(f"world: {summary['end']}", file=sys.stderr)
+        return 1
+    return exit_status(summary)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m world_sim", description=__doc__.split("\n\n")[0])
+    add_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_component(lambda: run(build_parser().parse_args(argv)))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
