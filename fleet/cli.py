@@ -15,6 +15,10 @@ from fleet.errors import UserError
 COMMAND_MODULES = (
     "fleet.cmd_sim",
     "fleet.cmd_bench",
+    "recordings.commands",
+    "fleet.cmd_run",
+    "fleet.cmd_netem",
+    "fleet.cmd_components",
 )
 
 
@@ -53,6 +57,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("fleet: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into head/less that exited early
+        import os
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -51,29 +51,7 @@ def alive(component: str) -> str:
 
 
 # --- recordings (appended by the recording helper) -------------------------------------------
-FOXGLOVE = "foxglove/*"          # derived, JSON-encoded Foxglove channels (recordings.foxglove)
 RECORDER = "recorder"            # the recorder's component name: liveliness token alive/recorder
-
-
-def pattern_of(rel: str) -> str:
-    """The MCAP topic (key pattern) of a *relative* key: ``robot/3/packet`` -> ``robot/*/packet``.
-
-    Unlike :func:`topic_of` it takes no prefix, so a relative key is never shortened.
-    """
-    parts = rel.split("/")
-    if len(parts) == 3 and parts[0] == "robot":
-        return f"robot/*/{parts[2]}"
-    if parts[0] == "alive":
-        return ALIVE
-    return rel
-
-
-def strip_prefix(prefix: str, key: str) -> str | None:
-    """``<prefix>/world/tick`` -> ``world/tick``; ``None`` when ``key`` is not under ``prefix``."""
-    p = prefix.strip("/")
-    if not p:
-        return key
-    return key[len(p) + 1:] if key.startswith(p + "/") else None
 
 # --- multi-process runtime (issue 3) ---
 DELIVERED = "robot/*/delivered"  # relay -> robot: the packets delivered to it (protocol.Inbox)

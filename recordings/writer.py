@@ -5,12 +5,20 @@ it was sent on the wire.  ``log_time`` is the receive time for live recordings; 
 simulation has no clock and logs tick ``k`` at ``k * TICK_NS`` so same-seed runs give identical
 files.  Metadata record ``run`` holds scenario, seed, shield, loss model, package versions and
 the command line; the scenario source is attached as ``scenario.toml``.
+
+Next to the raw channels the writer adds the JSON ``foxglove/*`` channels derived from them
+(:mod:`recordings.foxglove`), so one file serves the project's tools and Foxglove alike.  For live
+recordings (``flush_every_tick``) every tick's messages go into their own chunk, written and
+flushed to the OS when the next ``world/tick`` arrives: a killed recorder loses at most the tick
+in progress, and ``fleet recover`` salvages the rest.
 """
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
+from dataclasses import fields
 from importlib import metadata as pkg_metadata
 from pathlib import Path
 from typing import Any
@@ -19,10 +27,14 @@ from mcap.writer import CompressionType, Writer
 
 from fleet import keys
 from fleet.errors import UserError
+from recordings import foxglove
 
 TICK_NS = 1_000_000_000
 ENCODING = "msgpack"
 PROFILE = "as-shield-fleet"
+FORMAT_VERSION = 1
+COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+ROBOT_PARAMS = ("patience", "trigger_prob", "accept_prob", "yield_hold")
 
 
 def versions() -> dict[str, str]:
@@ -35,61 +47,122 @@ def versions() -> dict[str, str]:
     return out
 
 
+def encode_meta(run_meta: dict[str, Any]) -> dict[str, str]:
+    """MCAP metadata values are strings: strings stay, everything else is JSON."""
+    return {k: v if isinstance(v, str) else json.dumps(v) for k, v in run_meta.items()}
+
+
 class McapRecorder:
-    """Writes wire messages to an MCAP file, one channel per key pattern."""
+    """Writes wire messages to an MCAP file, one channel per key pattern, plus Foxglove channels."""
 
     def __init__(self, path: str | Path, run_meta: dict[str, Any], scenario_source: str = "",
-                 chunk_size: int = 64 * 1024) -> None:
+                 chunk_size: int = 64 * 1024, compression: str = "zstd", foxglove_channels: bool = True,
+                 flush_every_tick: bool = False, fsync: bool = False) -> None:
         self.path = Path(path)
+        if compression not in COMPRESSIONS:
+            raise UserError("--compression", f"expected one of {', '.join(COMPRESSIONS)}, got {compression!r}")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._fh = open(self.path, "wb")
         except OSError as exc:
             raise UserError(str(path), f"cannot write recording: {exc.strerror}") from None
-        self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w = Writer(self._fh, chunk_size=chunk_size, compression=COMPRESSIONS[compression])
         self._w.start(profile=PROFILE, library=f"as-shield-fleet {versions()['as-shield-fleet']}")
         self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
         self._seq: dict[int, int] = {}
-        self._w.add_metadata("run", {k: v if isinstance(v, str) else json.dumps(v) for k, v in run_meta.items()})
+        self._w.add_metadata("run", encode_meta(run_meta))
         if scenario_source:
             now = time.time_ns()
             self._w.add_attachment(now, now, "scenario.toml", "application/toml", scenario_source.encode())
-        self.count = 0
+        self._w.flush()  # header, metadata and attachment are on disk before the first message
+        self._deriver = foxglove.FoxgloveDeriver.from_meta(run_meta) if foxglove_channels else None
+        self.flush_every_tick, self.fsync = flush_every_tick, fsync
+        self.count = 0          # raw messages written
+        self.ticks = 0          # world/tick messages written
+        self._unflushed = 0
         self.closed = False
 
-    def channel(self, topic: str, encoding: str = ENCODING, schema_id: int = 0) -> int:
+    def channel(self, topic: str, encoding: str = ENCODING, schema: str | None = None) -> int:
+        """The channel id of ``topic``, registering it (and its schema) on first use."""
         cid = self._channels.get(topic)
         if cid is None:
-            cid = self._channels[topic] = self._w.register_channel(topic, encoding, schema_id)
+            sid = 0
+            if schema is not None:
+                sid = self._schemas.get(schema, 0)
+                if not sid:
+                    sid = self._schemas[schema] = self._w.register_schema(
+                        schema, foxglove.SCHEMA_ENCODING, foxglove.schema_bytes(schema))
+            cid = self._channels[topic] = self._w.register_channel(topic, encoding, sid)
         return cid
 
-    def write(self, topic: str, payload: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
-        cid = self.channel(topic)
+    def _add(self, cid: int, log_time_ns: int, payload: bytes, publish_time_ns: int) -> None:
         seq = self._seq.get(cid, 0)
         self._seq[cid] = seq + 1
-        self._w.add_message(cid, log_time_ns, payload, publish_time_ns if publish_time_ns is not None else log_time_ns, seq)
+        self._w.add_message(cid, log_time_ns, payload, publish_time_ns, seq)
+        self._unflushed += 1
+
+    def write(self, topic: str, payload: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        """Write one raw message on channel ``topic`` and the Foxglove messages derived from it."""
+        if topic == keys.TICK:
+            if self.flush_every_tick and self._unflushed:
+                self.end_tick()
+            self.ticks += 1
+        self._add(self.channel(topic), log_time_ns, payload,
+                  publish_time_ns if publish_time_ns is not None else log_time_ns)
         self.count += 1
+        if self._deriver is not None:
+            for ftopic, data in self._deriver.derive(topic, payload, log_time_ns):
+                cid = self.channel(ftopic, foxglove.MESSAGE_ENCODING, foxglove.TOPIC_SCHEMAS[ftopic])
+                self._add(cid, log_time_ns, data, log_time_ns)
+
+    def end_tick(self) -> None:
+        """Close the chunk in progress and hand it to the OS (and the disk, with ``fsync``)."""
+        if self.closed or not self._unflushed:
+            return
+        self._w.flush()
+        if self.fsync:
+            os.fsync(self._fh.fileno())
+        self._unflushed = 0
 
     def sink(self, key: str, payload: bytes, tick: int) -> None:
         """The ``fleet.sim`` sink: relative key, payload, tick (logged at ``tick * TICK_NS``)."""
         self.write(keys.topic_of("", key), payload, tick * TICK_NS)
 
     def close(self) -> None:
+        """Write the summary and indexes: the file is complete and indexed."""
         if not self.closed:
             self._w.finish()
             self._fh.close()
             self.closed = True
 
 
-def run_metadata(sc, shield: str, seed: int, network, source: str) -> dict[str, Any]:
-    return {"scenario": sc.name, "robots": list(sc.roster), "seed": seed, "shield": shield,
+def robot_params(sc, shield: str) -> dict[str, Any]:
+    """The RobotConfig parameters beyond the scenario, so ``fleet resim`` rebuilds the same configs."""
+    from fleet.sim import robot_configs
+    cfg = next(iter(robot_configs(sc, shield).values()))
+    return {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name in ROBOT_PARAMS}
+
+
+def run_metadata(sc, shield: str, seed: int, network, source: str, **extra: Any) -> dict[str, Any]:
+    """The ``run`` metadata record (see docs/recording.md); ``extra`` adds or overrides keys."""
+    meta = {"scenario": sc.name, "robots": list(sc.roster), "seed": seed, "shield": shield,
             "loss_model": network.describe(), "grid": sc.g, "robot_radius": sc.r_d,
             "position_error": sc.e, "map_rows": sc.grid.rows(),
             "targets": {str(r.robot_id): [list(r.target), r.target_heading] for r in sc.robots},
             "starts": {str(r.robot_id): [list(r.start), r.heading] for r in sc.robots},
+            "robot_params": robot_params(sc, shield), "format_version": FORMAT_VERSION,
+            "log_time": "tick * 1e9 ns" if source == "fleet sim" else "receive time, ns since the Unix epoch",
             "versions": versions(), "command_line": " ".join(sys.argv), "source": source,
             "created_wall_clock": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    meta.update(extra)
+    return meta
 
 
 def open_recorder(path: str, sc, args, shield: str, seed: int, network, source: str) -> McapRecorder:
     return McapRecorder(path, run_metadata(sc, shield, seed, network, source), sc.source)
+
+
+def default_path(scenario: str, directory: str | Path = "recordings") -> Path:
+    """``recordings/<scenario>-<UTC time>.mcap``: the recorder's output when none is given."""
+    return Path(directory) / f"{scenario}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}.mcap"

@@ -1,0 +1,205 @@
+"""A recording decoded into the run it describes: metadata, and per tick what every robot did.
+
+:func:`load` reads a file written by ``fleet sim --record`` or the recorder process and indexes
+its raw channels by the tick *inside* each message (never by ``log_time``, which is a receive time
+in live recordings): decisions and packets per tick and robot, poses and deliveries per tick.
+Messages that do not decode are counted, never fatal: a recording of a faulty run must still be
+inspectable.  Bad input (missing file, not MCAP, no ``run`` metadata, a truncated file where a
+complete one is needed) raises :class:`~fleet.errors.UserError` naming the file.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+
+from fleet import keys, protocol
+from fleet.errors import UserError
+from recordings.reader import McapContents, scan
+from robot_agent.grid import Cell, GridMap
+from robot_agent.packet import Packet, PacketError, decode_packet
+
+RUN_METADATA = "run"
+STRING_KEYS = frozenset({"scenario", "shield", "command_line", "source", "created_wall_clock", "prefix",
+                         "log_time"})
+
+
+def decode_meta(raw: dict[str, str]) -> dict[str, Any]:
+    """Inverse of :func:`recordings.writer.encode_meta`."""
+    out: dict[str, Any] = {}
+    for k, v in raw.items():
+        if k in STRING_KEYS:
+            out[k] = v
+            continue
+        try:
+            out[k] = json.loads(v)
+        except ValueError:
+            out[k] = v
+    return out
+
+
+def message_tick(topic: str, data: bytes) -> int | None:
+    """The tick a raw message belongs to (its ``tick`` field, ``k`` for packets), if it has one."""
+    if topic.startswith("foxglove/"):
+        return None
+    try:
+        m = msgpack.unpackb(data, raw=False, strict_map_key=False)
+    except Exception:
+        return None
+    if not isinstance(m, dict):
+        return None
+    t = m.get("tick", m.get("k"))
+    return t if isinstance(t, int) and not isinstance(t, bool) else None
+
+
+@dataclass
+class Recording:
+    """One recorded run; see the module docstring."""
+
+    path: Path
+    contents: McapContents
+    meta: dict[str, Any]
+    decisions: dict[int, dict[int, protocol.Decision]] = field(default_factory=dict)
+    packets: dict[int, dict[int, tuple[Packet, bytes]]] = field(default_factory=dict)
+    poses: dict[int, protocol.Poses] = field(default_factory=dict)
+    deliveries: dict[int, list[tuple[int, int, int, str]]] = field(default_factory=dict)
+    tick_messages: dict[int, protocol.Tick] = field(default_factory=dict)
+    commands: dict[int, dict[int, protocol.Command]] = field(default_factory=dict)
+    events: list[protocol.Event] = field(default_factory=list)
+    netem: list[protocol.NetemState] = field(default_factory=list)
+    withheld: dict[tuple[int, int], str] = field(default_factory=dict)  # (tick, robot) -> why
+    summary: dict | None = None
+    undecodable: dict[str, int] = field(default_factory=dict)
+    duplicates: dict[str, int] = field(default_factory=dict)
+
+    # --- the run's parameters, from the metadata ---
+    @property
+    def roster(self) -> tuple[int, ...]:
+        return tuple(int(r) for r in self.meta.get("robots", ()))
+
+    @property
+    def grid(self) -> GridMap:
+        return GridMap.from_rows(list(self.meta["map_rows"]), float(self.meta["grid"]))
+
+    @property
+    def r_d(self) -> float:
+        return float(self.meta.get("robot_radius", 0.0704))
+
+    @property
+    def e(self) -> float:
+        return float(self.meta.get("position_error", 0.02))
+
+    @property
+    def starts(self) -> dict[int, tuple[Cell, int]]:
+        return {int(k): ((v[0][0], v[0][1]), int(v[1])) for k, v in self.meta.get("starts", {}).items()}
+
+    @property
+    def targets(self) -> dict[int, tuple[Cell, int | None]]:
+        return {int(k): ((v[0][0], v[0][1]), v[1]) for k, v in self.meta.get("targets", {}).items()}
+
+    @property
+    def ticks(self) -> list[int]:
+        """The ticks that ran (a ``world/tick`` or a decision), sorted; a ``world/poses`` of the
+        state after the last tick is an observation, not a tick."""
+        return sorted(set(self.tick_messages) | set(self.decisions))
+
+    def decision_cells(self, tick: int) -> dict[int, Cell]:
+        return {i: tuple(d.cell) for i, d in self.decisions.get(tick, {}).items()}
+
+    def pose_cells(self, tick: int) -> dict[int, Cell]:
+        p = self.poses.get(tick)
+        return {} if p is None else {int(r[0]): (int(r[4]), int(r[5])) for r in p.poses}
+
+    def final_cells(self) -> dict[int, tuple[Cell, int]]:
+        """Each robot's state after its last recorded step (the cell and heading its packet reports)."""
+        out: dict[int, tuple[Cell, int]] = {}
+        for t in sorted(self.packets):
+            for i, (p, _) in self.packets[t].items():
+                out[i] = (p.cell, p.heading)
+        return out
+
+    def paths(self) -> dict[int, list[Cell]]:
+        """Each robot's cell sequence over the run (consecutive repeats removed)."""
+        seq: dict[int, list[Cell]] = {i: [] for i in self.roster}
+        for t in self.ticks:
+            cells = self.pose_cells(t) or self.decision_cells(t)
+            for i, c in cells.items():
+                seq.setdefault(i, [])
+                if not seq[i] or seq[i][-1] != c:
+                    seq[i].append(c)
+        for i, (c, _) in self.final_cells().items():
+            s = seq.setdefault(i, [])
+            if not s or s[-1] != c:
+                s.append(c)
+        return seq
+
+
+def _count(d: dict[str, int], topic: str) -> None:
+    d[topic] = d.get(topic, 0) + 1
+
+
+def load(path: str | Path, allow_truncated: bool = False) -> Recording:
+    """Read and decode a recording; see the module docstring for the errors."""
+    contents = scan(path)
+    path = Path(path)
+    if not contents.complete and not allow_truncated:
+        raise UserError(str(path), f"truncated MCAP file ({contents.stop_reason}; "
+                        f"{len(contents.messages)} messages readable); salvage it with "
+                        f"'fleet recover {path} FIXED.mcap'")
+    runs = [m for m in contents.metadata if m.name == RUN_METADATA]
+    if not runs:
+        raise UserError(str(path), "no 'run' metadata record: not a recording of fleet sim or fleet run")
+    rec = Recording(path, contents, decode_meta(dict(runs[0].metadata)))
+    for k in ("robots", "map_rows", "grid"):
+        if k not in rec.meta:
+            raise UserError(str(path), f"the 'run' metadata has no {k!r} key")
+    for m in contents.messages:
+        _index(rec, m.topic, m.data)
+    return rec
+
+
+def _index(rec: Recording, topic: str, data: bytes) -> None:
+    if topic.startswith("foxglove/") or topic == keys.INBOX:
+        return  # derived channels; inbox copies are the packets again
+    if topic == keys.PACKET:
+        try:
+            p = decode_packet(data)
+        except PacketError:
+            _count(rec.undecodable, topic)
+            return
+        per = rec.packets.setdefault(p.tick, {})
+        if p.sender in per:
+            _count(rec.duplicates, topic)
+        else:
+            per[p.sender] = (p, data)
+        return
+    try:
+        msg = protocol.decode(data)
+    except protocol.MessageError:
+        _count(rec.undecodable, topic)
+        return
+    if isinstance(msg, protocol.Decision):
+        per_d = rec.decisions.setdefault(msg.tick, {})
+        if msg.robot in per_d:
+            _count(rec.duplicates, topic)
+        else:
+            per_d[msg.robot] = msg
+    elif isinstance(msg, protocol.Poses):
+        rec.poses.setdefault(msg.tick, msg)
+    elif isinstance(msg, protocol.Tick):
+        rec.tick_messages.setdefault(msg.tick, msg)
+    elif isinstance(msg, protocol.Delivery):
+        rec.deliveries.setdefault(msg.tick, []).extend(tuple(r) for r in msg.links)
+    elif isinstance(msg, protocol.Command):
+        rec.commands.setdefault(msg.tick, {}).setdefault(msg.robot, msg)
+    elif isinstance(msg, protocol.Event):
+        rec.events.append(msg)
+    elif isinstance(msg, protocol.NetemState):
+        rec.netem.append(msg)
+    elif isinstance(msg, protocol.Summary):
+        rec.summary = dict(msg.summary)
+    elif type(msg).__name__ == "Withheld":  # runtime: the motion did not happen, no packet sent
+        rec.withheld[(msg.tick, msg.robot)] = msg.reason
