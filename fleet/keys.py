@@ -60,8 +60,3 @@ DIGEST = "robot/*/digest"        # robot -> world: joint-state digest for cycle 
 STATUS = "world/status"          # world -> supervisor: per-tick progress (protocol.Status)
 
 RUNTIME_TOPICS = (DELIVERED, WITHHELD, DIGEST, STATUS)
-
-
-def robot_alive(robot: int) -> str:
-    """The liveliness token of one robot process: ``alive/robot-<id>``."""
-    return alive(f"robot-{robot}")

@@ -16,14 +16,17 @@ class Progress:
         self.enabled = force or self.stream.isatty()
         self._last = ""
         self._drawn_at = 0.0
+        self._pending: tuple[int, int, int, int] | None = None
 
     def update(self, tick: int, arrived: int, dropped: int, overrides: int) -> None:
         if not self.enabled:
             return
+        self._pending = (tick, arrived, dropped, overrides)
         now = time.monotonic()
         if now - self._drawn_at < 0.1 and tick < self.total:
-            return  # redraw at most ten times a second
+            return  # redraw at most ten times a second; close() draws the last state
         self._drawn_at = now
+        self._pending = None
         n = min(self.width, self.width * tick // self.total)
         line = (f"\r[{'#' * n}{'.' * (self.width - n)}] tick {tick}/{self.total}  "
                 f"arrived {arrived}/{self.robots}  dropped {dropped}  overrides {overrides}")
@@ -33,6 +36,9 @@ class Progress:
             self._last = line
 
     def close(self) -> None:
+        if self._pending is not None:
+            self._drawn_at = 0.0
+            self.update(*self._pending)
         if self.enabled and self._last:
             self.stream.write("\n")
             self.stream.flush()

@@ -6,7 +6,7 @@ The robot packet itself is :class:`robot_agent.packet.Packet` with its own compa
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from typing import Any
 
 import msgpack
@@ -108,6 +108,17 @@ MESSAGES: dict[str, type] = {c.__name__: c for c in
                               Control, Summary)}
 
 
+_FIELDS: dict[type, tuple[str, ...]] = {}
+_DICT_TYPES = {"NetemSet", "NetemState", "Summary"}  # free-form dict fields keep their lists
+
+
+def _names(cls: type) -> tuple[str, ...]:
+    names = _FIELDS.get(cls)
+    if names is None:
+        names = _FIELDS[cls] = tuple(f.name for f in fields(cls))
+    return names
+
+
 def _tuplify(v: Any) -> Any:
     if isinstance(v, list):
         return tuple(_tuplify(x) for x in v)
@@ -115,10 +126,15 @@ def _tuplify(v: Any) -> Any:
 
 
 def to_wire(msg: Any) -> dict:
-    d = asdict(msg)
-    d["v"] = SCHEMA_VERSION
-    d["type"] = type(msg).__name__
-    return d
+    """The msgpack-ready map: the fields in declaration order, then ``v`` and ``type``.
+
+    Fields hold plain values, tuples or dicts, so a shallow map is enough (no ``asdict`` deep
+    copy: on the runtime's hot path a 380-row Delivery is encoded every tick).
+    """
+    m = {n: getattr(msg, n) for n in _names(type(msg))}
+    m["v"] = SCHEMA_VERSION
+    m["type"] = type(msg).__name__
+    return m
 
 
 def encode(msg: Any) -> bytes:
@@ -128,22 +144,24 @@ def encode(msg: Any) -> bytes:
 def decode(data: bytes) -> Any:
     """Bytes -> message dataclass; raises MessageError on a bad version, type or field."""
     try:
-        m = msgpack.unpackb(data, raw=False, strict_map_key=False)
+        m = msgpack.unpackb(data, raw=False, strict_map_key=False, use_list=False)
     except Exception as exc:
         raise MessageError(f"not msgpack: {exc}") from None
+    if isinstance(m, dict) and m.get("type") in _DICT_TYPES:
+        m = msgpack.unpackb(data, raw=False, strict_map_key=False)  # dict fields keep lists
     return from_wire(m)
 
 
 def from_wire(m: Any) -> Any:
+    """A decoded map -> message dataclass (lists become tuples except in free-form dicts)."""
     if not isinstance(m, dict) or m.get("v") != SCHEMA_VERSION:
         raise MessageError(f"unknown schema version {m.get('v') if isinstance(m, dict) else None!r}")
     cls = MESSAGES.get(m.get("type"))
     if cls is None:
         raise MessageError(f"unknown message type {m.get('type')!r}")
-    names = {f.name for f in fields(cls)}
+    free = cls.__name__ in _DICT_TYPES
     try:
-        return cls(**{k: (v if k in ("spec", "settings", "summary") else _tuplify(v))
-                      for k, v in m.items() if k in names})
+        return cls(**{k: (m[k] if free else _tuplify(m[k])) for k in _names(cls) if k in m})
     except TypeError as exc:
         raise MessageError(f"{cls.__name__}: {exc}") from None
 

@@ -15,6 +15,7 @@ from fleet.monitor import Violation, check_tick
 from fleet.scenario import Scenario
 from netem.loss import LossNetwork
 from robot_agent.abstraction import Input
+from robot_agent.grid import heading_angle
 from robot_agent.packet import Packet, assemble_inbox, encode_packet
 from robot_agent.rng import tick_rng
 from robot_agent.step import ALPHA, RobotConfig, RobotState, StepResult, step
@@ -104,9 +105,10 @@ class FleetSim:
                                 arrival_tick={i: None for i in sc.roster},
                                 paths={r.robot_id: [r.start] for r in sc.robots})
 
-    def _emit(self, key: str, payload: bytes) -> None:
+    def _emit(self, key: str, msg: object) -> None:
+        """Send a protocol message (or raw packet bytes) to the sink; encode only if there is one."""
         if self.sink is not None:
-            self.sink(key, payload, self.tick)
+            self.sink(key, msg if isinstance(msg, bytes) else protocol.encode(msg), self.tick)
 
     def _deterministic(self) -> bool:
         specs = [self.net.default, *self.net.overrides.values()]
@@ -117,17 +119,19 @@ class FleetSim:
         """Run one tick of every robot, deliver their packets and check the invariants."""
         k, res, sc = self.tick, self.result, self.sc
         before = {i: s.cell for i, s in self.states.items()}
-        self._emit(keys.TICK, protocol.encode(protocol.Tick(k)))
-        self._emit(keys.POSES, protocol.encode(self._poses()))
+        self._emit(keys.TICK, protocol.Tick(k))
+        if self.sink is not None:
+            self._emit(keys.POSES, self._poses())
         results: dict[int, StepResult] = {}
         for i in sc.roster:
             st = self.states[i]
             inbox = assemble_inbox(i, k, sc.roster, self.pending[i])
             r = step(self.cfgs[i], st, inbox.packets, st.state, tick_rng(self.seed, i, k))
             results[i] = r
-            self._emit(keys.robot_key(keys.DECISION, i), protocol.encode(
-                decision_message(k, i, st.state, r, inbox.packets, len(inbox.rejected))))
-            self._emit(keys.robot_key(keys.COMMAND, i), protocol.encode(protocol.Command(k, i, int(r.applied))))
+            if self.sink is not None:
+                self._emit(keys.robot_key(keys.DECISION, i),
+                           decision_message(k, i, st.state, r, inbox.packets, len(inbox.rejected)))
+                self._emit(keys.robot_key(keys.COMMAND, i), protocol.Command(k, i, int(r.applied)))
             res.shield_overrides += r.overridden
             res.avoidance_trajectories += r.event in ("avoidance", "yield")
         after = {i: r.state.cell for i, r in results.items()}
@@ -135,7 +139,7 @@ class FleetSim:
         complete = {i: not r.dropout for i, r in results.items()}
         for v in check_tick(k, before, after, announced, complete, self.sent_prev):
             res.violations.append(v)
-            self._emit(keys.EVENT, protocol.encode(protocol.Event(k, v.kind, v.robots, v.cells)))
+            self._emit(keys.EVENT, protocol.Event(k, v.kind, v.robots, v.cells))
         self._deliver(k, results)
         for i, r in results.items():
             self.states[i] = r.state
@@ -155,7 +159,8 @@ class FleetSim:
         nxt: dict[int, list[Packet]] = {i: [] for i in self.sc.roster}
         rows = []
         for i, r in results.items():
-            self._emit(keys.robot_key(keys.PACKET, i), encode_packet(r.packet))
+            if self.sink is not None:
+                self._emit(keys.robot_key(keys.PACKET, i), encode_packet(r.packet))
             for j in self.sc.roster:
                 if j == i:
                     continue
@@ -164,12 +169,11 @@ class FleetSim:
                 self.result.packets_dropped += d.copies == 0
                 nxt[j].extend([r.packet] * d.copies)
                 rows.append((i, j, d.copies, d.reason))
-        self._emit(keys.DELIVERY, protocol.encode(protocol.Delivery(k, tuple(rows))))
+        self._emit(keys.DELIVERY, protocol.Delivery(k, tuple(rows)))
         self.pending = nxt
         self.sent_prev = {i: r.packet for i, r in results.items()}
 
     def _poses(self) -> protocol.Poses:
-        from robot_agent.grid import heading_angle
         rows = []
         for i, s in self.states.items():
             x, y = self.sc.grid.centre(s.cell)
@@ -204,7 +208,7 @@ class FleetSim:
         if not res.all_arrived and not res.deadlock:
             waiting = [i for i, a in zip(self.sc.roster, res.arrived) if not a]
             res.deadlock = all(self.still[i] >= STUCK_TICKS for i in waiting)
-        self._emit(keys.SUMMARY, protocol.encode(protocol.Summary(res.summary())))
+        self._emit(keys.SUMMARY, protocol.Summary(res.summary()))
         return res
 
 

@@ -42,7 +42,6 @@ from fleet.scenario import Scenario
 from fleet.sim import STUCK_TICKS, SimResult, default_max_ticks, robot_configs
 from netem.settings import deterministic
 from robot_agent.abstraction import Input, State
-from robot_agent.grid import heading_angle
 from robot_agent.packet import Packet
 from robot_agent.step import ALPHA
 from world_sim.model import World, WorldTickReport, make_world
@@ -50,6 +49,7 @@ from world_sim.model import World, WorldTickReport, make_world
 log = logging.getLogger("world")
 POLL_S = 0.2
 CMD_FRACTION = 0.5  # realtime: commands must arrive within this fraction of a tick
+GONE_GRACE_S = 0.5  # a vanished component aborts the run unless a stop message follows this soon
 
 
 class RunAborted(Exception):
@@ -91,13 +91,14 @@ class WorldProcess:
         res.arrived = [False] * len(self.roster)
         self.states: dict[int, State] = {r.robot_id: (r.start, r.heading) for r in sc.robots}
         self.still = {i: 0 for i in self.roster}
-        self.prev_decisions: dict[int, protocol.Decision] = {}
+        self.recent: dict[int, list[protocol.Decision]] = {i: [] for i in self.roster}
         self.min_distance = math.inf
         self.withheld = 0
         self.latency: list[float] = []
         self.sim_time = 0.0
         self.end = ""
         self._started = False
+        self.gone: dict[str, float] = {}
         for k in (keys.POSES, keys.TICK, keys.EVENT, keys.STATUS, keys.SUMMARY, keys.CONTROL):
             bus.publisher(k)
         put = self.q.put
@@ -124,8 +125,8 @@ class WorldProcess:
                 self.alive.add(name)
             else:
                 self.alive.discard(name)
-                if name in self.required and self._started and not self.end:
-                    self.stopped = self.stopped or f"aborted: {name} went away"
+                if name in self.required and self._started and not self.end and name not in self.gone:
+                    self.gone[name] = time.monotonic()  # a stop message may be just behind it
             return True
         try:
             msg = protocol.decode(data)
@@ -136,6 +137,8 @@ class WorldProcess:
             self.cmds.setdefault(msg.tick, {})[msg.robot] = msg.input
         elif kind == "decision" and isinstance(msg, protocol.Decision):
             self.decisions.setdefault(msg.tick, {})[msg.robot] = msg
+            if msg.robot in self.recent:
+                self.recent[msg.robot] = [*self.recent[msg.robot][-3:], msg]
         elif kind == "digest" and isinstance(msg, protocol.Digest):
             self.digests.setdefault(msg.tick, {})[msg.robot] = msg.digest
         elif kind == "delivery" and isinstance(msg, protocol.Delivery):
@@ -170,7 +173,7 @@ class WorldProcess:
         """Pump messages until ``done()``; False on stop; RunAborted after ``timeout`` idle s."""
         last = time.monotonic()
         while not done():
-            if self.stop.is_set() or self.stopped:
+            if self._halted():
                 return False
             if self._pump(POLL_S):
                 last = time.monotonic()
@@ -183,7 +186,7 @@ class WorldProcess:
             return ", ".join(c for c in self.required if c not in self.alive)
         t0 = time.monotonic()
         while any(c not in self.alive for c in self.required):
-            if self.stop.is_set() or self.stopped:
+            if self._halted():
                 return False
             self._pump(POLL_S)
             if time.monotonic() - t0 > self.ready_timeout:
@@ -192,19 +195,24 @@ class WorldProcess:
         return True
 
     def _missing(self, k: int) -> str:
+        """What tick k still waits for (for the stall message)."""
+        if k > 0 and k - 1 not in self.delivered:
+            return f"tick {k - 1}: the relay's delivery"
+        if not self._have_digests(k):
+            return f"tick {k}: " + ", ".join(f"robot-{i} digest" for i in self.roster
+                                             if i not in self.digests.get(k, {}))
         need = [f"robot-{i} command" for i in self.roster if i not in self.cmds.get(k, {})]
         need += [f"robot-{i} decision" for i in self.roster if i not in self.decisions.get(k, {})]
-        if self._need_digest(k):
-            need += [f"robot-{i} digest" for i in self.roster if i not in self.digests.get(k, {})]
-        return f"tick {k}: " + ", ".join(need) if need else f"tick {k}: relay delivery"
+        return f"tick {k}: " + (", ".join(need) or "nothing")
 
-    def _need_digest(self, k: int) -> bool:
-        return self.shield == ALPHA and k > 0 and not self.realtime
+    def _have_digests(self, k: int) -> bool:
+        if self.shield != ALPHA or k == 0 or self.realtime:
+            return True
+        return len(self.digests.get(k, ())) == len(self.roster)
 
     def _have_all(self, k: int) -> bool:
         n = len(self.roster)
-        return (len(self.cmds.get(k, ())) == n and len(self.decisions.get(k, ())) == n
-                and (not self._need_digest(k) or len(self.digests.get(k, ())) == n))
+        return len(self.cmds.get(k, ())) == n and len(self.decisions.get(k, ())) == n
 
     # -- the loop ----------------------------------------------------------------------------
     def _publish_start(self, k: int) -> None:
@@ -216,56 +224,68 @@ class WorldProcess:
         return protocol.Poses(k, rows, self.sim_time)
 
     def run(self) -> dict:
-        t_wall = time.monotonic()
         k = 0
+        t0 = time.monotonic()
         try:
             if not self.wait_ready():
-                return self._finish(0, t_wall)
+                return self._finish(0, t0)
             poses = self.world.poses()
             self.bus.put(keys.POSES, protocol.encode(self._poses_msg(0, poses, self.states)))
-            self._publish_start(0)
-            t_tick = time.monotonic()
+            t0 = t_tick = time.monotonic()
             while True:
-                if self.realtime:
-                    deadline = t_tick + CMD_FRACTION * self.tick_s
-                    while not self._have_all(k) and not (self.stop.is_set() or self.stopped):
-                        if not self._pump(deadline - time.monotonic()) and time.monotonic() >= deadline:
-                            break
-                    if self.stop.is_set() or self.stopped:
+                if k > 0:
+                    if not self._between_ticks(k, t_tick):
                         break
-                elif not self._wait(lambda: self._have_all(k), lambda: self._missing(k),
-                                    self.stall_timeout):
+                    if self._cycle(k):
+                        break
+                t_tick = time.monotonic()
+                self._publish_start(k)
+                if not self._collect(k, t_tick):
                     break
                 self.latency.append(time.monotonic() - t_tick)
-                if self._cycle(k):
-                    break
                 self._execute(k)
                 k += 1
                 self.result.ticks = k
+                self._forget(k)
                 if self.result.all_arrived or k >= self.max_ticks:
                     self.end = "arrived" if self.result.all_arrived else "max-ticks"
                     if not self.realtime:  # let the last packets' fate be counted
-                        self._wait(lambda: k - 1 in self.delivered, lambda: self._missing(k - 1),
+                        self._wait(lambda: k - 1 in self.delivered, lambda: self._missing(k),
                                    self.stall_timeout)
                     break
-                if self.realtime:
-                    t_next = t_tick + self.tick_s
-                    while time.monotonic() < t_next and not (self.stop.is_set() or self.stopped):
-                        self._pump(t_next - time.monotonic())
-                    if self.stop.is_set() or self.stopped:
-                        break
-                    t_tick = max(t_next, time.monotonic())  # behind: restart the clock
-                else:
-                    if not self._wait(lambda: k - 1 in self.delivered, lambda: self._missing(k - 1),
-                                      self.stall_timeout):
-                        break
-                    t_tick = time.monotonic()
-                self._publish_start(k)
-                self._forget(k)
         except RunAborted as exc:
             self.stopped = f"aborted: {exc}"
             log.error("world: %s", exc)
-        return self._finish(k, t_wall)
+        return self._finish(k, t0)
+
+    def _halted(self) -> bool:
+        """Stop requested, or a required component gone for GONE_GRACE_S without a stop message."""
+        if self.gone and not self.stopped:
+            name, t = min(self.gone.items(), key=lambda kv: kv[1])
+            if time.monotonic() - t > GONE_GRACE_S:
+                self.stopped = f"aborted: {name} went away"
+        return self.stop.is_set() or bool(self.stopped)
+
+    def _between_ticks(self, k: int, t_prev: float) -> bool:
+        """Wait until tick k may start: lock-step, the relay delivered tick k-1 (and, under shield
+        alpha, every robot sent its digest); realtime, the wall clock reaches the tick."""
+        if self.realtime:
+            t_next = t_prev + self.tick_s
+            while time.monotonic() < t_next and not self._halted():
+                self._pump(t_next - time.monotonic())
+            return not self._halted()
+        return self._wait(lambda: k - 1 in self.delivered and self._have_digests(k),
+                          lambda: self._missing(k), self.stall_timeout)
+
+    def _collect(self, k: int, t_tick: float) -> bool:
+        """Wait for tick k's commands: all of them (lock-step) or those before the deadline."""
+        if not self.realtime:
+            return self._wait(lambda: self._have_all(k), lambda: self._missing(k), self.stall_timeout)
+        deadline = t_tick + CMD_FRACTION * self.tick_s
+        while not self._have_all(k) and not self._halted():
+            if not self._pump(deadline - time.monotonic()) and time.monotonic() >= deadline:
+                break
+        return not self._halted()
 
     def _forget(self, k: int) -> None:
         for d in (self.cmds, self.decisions, self.digests):
@@ -295,11 +315,11 @@ class WorldProcess:
         after_states = self._sensed_states(report)
         self.bus.put(keys.POSES, protocol.encode(self._poses_msg(k + 1, report.poses, after_states)))
         after = {i: s[0] for i, s in after_states.items()}
-        announced = {i: (self.prev_decisions[i].next_cell if i in self.prev_decisions else None)
-                     for i in self.roster}
+        last = self._last_decisions(k)  # each robot's latest step before tick k
+        announced = {i: (last[i].next_cell if i in last else None) for i in self.roster}
         complete = {i: (i in decs and not decs[i].dropout) for i in self.roster}
-        sent_prev = {i: Packet(i, k - 1, 0, d.cell, d.heading, d.next_cell, d.blocked)
-                     for i, d in self.prev_decisions.items()}
+        sent_prev = {i: Packet(i, d.tick, 0, d.cell, d.heading, d.next_cell, d.blocked)
+                     for i, d in last.items()}
         found = check_tick(k, before, after, announced, complete, sent_prev)
         found += self._physical(k, report, after_states)
         for v in found:
@@ -321,11 +341,21 @@ class WorldProcess:
                 res.arrival_tick[i] = None
         res.arrived = [res.arrival_tick[i] is not None for i in self.roster]
         self.states = after_states
-        self.prev_decisions = decs
         self.min_distance = min(self.min_distance, report.min_distance_m)
         self.bus.put(keys.STATUS, protocol.encode(protocol.Status(
             k + 1, sum(res.arrived), res.packets_dropped, res.shield_overrides,
             self.min_distance if math.isfinite(self.min_distance) else -1.0)))
+
+    def _last_decisions(self, k: int) -> dict[int, protocol.Decision]:
+        """Per robot, its latest decision before tick k: what it announced and blocks now (in
+        lock-step always tick k-1's; in realtime a robot that fell behind may have skipped ticks,
+        and a decision that missed the deadline still set the robot's announcement)."""
+        out = {}
+        for i, ds in self.recent.items():
+            before = [d for d in ds if d.tick < k]
+            if before:
+                out[i] = before[-1]
+        return out
 
     def _sensed_states(self, report: WorldTickReport) -> dict[int, State]:
         """The abstract state of every pose: R's state, else the nearest cell and quarter turn."""
@@ -351,7 +381,7 @@ class WorldProcess:
             out.append(Violation(k, "pose out of relation R with its cell", (i,), (states[i][0],)))
         return out
 
-    def _finish(self, k: int, t_wall: float) -> dict:
+    def _finish(self, k: int, t0: float) -> dict:
         res = self.result
         res.ticks = k
         if not res.all_arrived and not res.deadlock:
@@ -359,13 +389,17 @@ class WorldProcess:
             res.deadlock = k > 0 and all(self.still[i] >= STUCK_TICKS for i in waiting)
         if self.stopped and not self.end:
             self.end = self.stopped
-        wall = time.monotonic() - t_wall
+        wall = time.monotonic() - t0
         s = res.summary()
         s.update({
             "min_distance_m": self.min_distance if math.isfinite(self.min_distance) else None,
             "world": self.kind, "realtime": self.realtime, "tick_s": self.tick_s,
             "end": self.end or "stopped", "cycle": res.cycle, "packets_withheld": self.withheld,
             "paths": {str(i): [list(c) for c in p] for i, p in res.paths.items()},
+            "final": {str(i): {"cell": list(self.states[i][0]), "heading": self.states[i][1],
+                               "next_cell": (list(self.recent[i][-1].next_cell)
+                                             if self.recent[i] else None)}
+                      for i in self.roster},
             "sim_time_s": self.sim_time, "wall_s": round(wall, 4),
             "ticks_per_s": round(k / wall, 2) if wall > 0 else None,
             "decision_latency_ms": {
@@ -415,19 +449,19 @@ def run(args: argparse.Namespace) -> int:
     if max_ticks < 1:
         raise UserError("--max-ticks", "must be at least 1")
     stop = StopFlag().install()
-    world = make_world(args.world, sc.grid, {r.robot_id: (r.start, r.heading) for r in sc.robots},
-                       sc.r_d, sc.e, tick_s=args.tick_s, gui=args.gui)
+    bus = open_bus(args, "world")
     try:
-        bus = open_bus(args, "world")
+        world = make_world(args.world, sc.grid, {r.robot_id: (r.start, r.heading) for r in sc.robots},
+                           sc.r_d, sc.e, tick_s=args.tick_s, gui=args.gui)
         try:
             proc = WorldProcess(bus, sc, args.shield, world, args.world, args.seed, args.realtime,
                                 args.tick_s, max_ticks, tuple(args.wait_for), stop,
                                 args.ready_timeout, args.stall_timeout)
             summary = proc.run()
         finally:
-            bus.close()
+            world.close()
     finally:
-        world.close()
+        bus.close()
     if args.json:
         print(json.dumps(summary))
     else:

@@ -1,0 +1,226 @@
+"""The robot process: one robot's five-step loop (DESIGN.md section 3) over Zenoh.
+
+``python -m robot_agent --id I --connect ENDPOINT --prefix P [--scenario NAME_OR_FILE ...]``
+(also ``fleet robot``).  Every process loads the same scenario deterministically from the same
+options, so it knows the roster, the map and its own start and target without a handshake.
+
+Each tick k:
+
+1. receive: the packets the relay delivered for tick k-1 (``robot/I/delivered``).  Lock-step: the
+   robot waits for the relay's ``final`` inbox message of tick k-1, which comes after every
+   packet on the same key, so FIFO order makes the inbox complete, and for the world's
+   ``Tick(k)`` (the world starts tick k once the relay reported ``Delivery(k-1)``).  Realtime:
+   whatever arrived before the world's ``Tick(k)``; anything later is stale for the next tick.  Late, duplicated,
+   stale, malformed and unknown-sender packets are rejected by
+   :func:`robot_agent.packet.assemble_inbox`, counted and logged, never fatal;
+2-4. :func:`robot_agent.step.step` with the pose the world reported (``world/poses`` of tick k),
+   then ``Decision`` and ``Command`` to the world;
+5. when the world reports the pose after tick k's motion (``Poses(k+1)``) and it is the state the
+   step predicted, the packet is broadcast; otherwise (the motion did not happen) the packet is
+   withheld (``robot/I/withheld``): the others count it missing, which is safe, and the next
+   step resyncs from the sensed pose.
+
+Under shield alpha (lock-step) the robot publishes, as soon as its inbox for tick k-1 is complete,
+a digest of its state and pending packets, so the world can prove a deadlock by a repeated joint
+state before it starts tick k, exactly as ``fleet sim`` does.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import logging
+import queue
+import sys
+from dataclasses import replace
+
+from fleet import keys, protocol
+from fleet.component import (Bus, StopFlag, add_connection_args, die_with_parent, open_bus,
+                             run_component, setup_logging)
+from fleet.errors import UserError
+from fleet.options import add_scenario_args, scenario_from_args
+from fleet.sim import decision_message, robot_configs
+from robot_agent.abstraction import State
+from robot_agent.packet import PacketError, assemble_inbox, decode_packet, encode_packet
+from robot_agent.rng import tick_rng
+from robot_agent.step import ALPHA, RobotConfig, RobotState, StepResult, step
+
+log = logging.getLogger("robot")
+POLL_S = 0.2  # how often a waiting loop looks at the stop flag
+
+
+def state_digest(state: RobotState, pending: list[bytes]) -> int:
+    """A stable 63-bit digest of the state (tick counters removed) and the pending packets."""
+    pk: list[object] = []
+    for b in pending:
+        try:
+            pk.append(replace(decode_packet(b), tick=0, seq=0))
+        except PacketError:
+            pk.append(b)
+    text = repr((replace(state, tick=0, seq=0), tuple(pk)))
+    return int.from_bytes(hashlib.blake2b(text.encode(), digest_size=8).digest(), "big") >> 1
+
+
+class RobotProcess:
+    """The event loop of one robot: subscriptions feed one queue; the main thread steps."""
+
+    def __init__(self, bus: Bus, cfg: RobotConfig, start: State, seed: int, realtime: bool,
+                 stop: StopFlag) -> None:
+        self.bus, self.cfg, self.seed, self.realtime, self.stop = bus, cfg, seed, realtime, stop
+        self.me = cfg.robot_id
+        self.state = RobotState.initial(*start)
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self.sensed: dict[int, State] = {}
+        self.finals: set[int] = set()
+        self.pending: list[bytes] = []
+        self.latest_tick = -1
+        self.next_tick = 0
+        self.awaiting: tuple[int, StepResult] | None = None
+        self.rejected = 0
+        self.withheld = 0
+        self.stopped = False
+        me = self.me
+        self.k_decision = keys.robot_key(keys.DECISION, me)
+        self.k_cmd = keys.robot_key(keys.COMMAND, me)
+        self.k_packet = keys.robot_key(keys.PACKET, me)
+        self.k_withheld = keys.robot_key(keys.WITHHELD, me)
+        self.k_digest = keys.robot_key(keys.DIGEST, me)
+        for k in (self.k_decision, self.k_cmd, self.k_packet, self.k_withheld):
+            bus.publisher(k)
+        if cfg.shield == ALPHA:
+            bus.publisher(self.k_digest)
+        put = self.q.put
+        bus.subscribe(keys.POSES, lambda k, b: put(("poses", b)))
+        bus.subscribe(keys.robot_key(keys.DELIVERED, me), lambda k, b: put(("inbox", b)))
+        bus.subscribe(keys.CONTROL, lambda k, b: put(("control", b)))
+        bus.subscribe(keys.TICK, lambda k, b: put(("tick", b)))
+        bus.announce()
+
+    # -- events -------------------------------------------------------------------------
+    def _on(self, kind: str, data: bytes) -> None:
+        try:
+            msg = protocol.decode(data)
+        except protocol.MessageError as exc:
+            log.warning("robot %d: undecodable %s message: %s", self.me, kind, exc)
+            return
+        if kind == "poses" and isinstance(msg, protocol.Poses):
+            for row in msg.poses:
+                if row[0] == self.me:
+                    self.sensed[msg.tick] = ((row[4], row[5]), row[6])
+                    break
+            else:
+                log.error("robot %d: no pose for me in Poses(%d)", self.me, msg.tick)
+        elif kind == "inbox" and isinstance(msg, protocol.Inbox):
+            self.pending.extend(msg.packets)
+            if msg.final:
+                self.finals.add(msg.tick)
+                if self.cfg.shield == ALPHA and not self.realtime:
+                    d = state_digest(self.state, self.pending)
+                    self.bus.put(self.k_digest, protocol.encode(protocol.Digest(msg.tick + 1, self.me, d)))
+        elif kind == "tick" and isinstance(msg, protocol.Tick):
+            self.latest_tick = max(self.latest_tick, msg.tick)
+        elif kind == "control" and isinstance(msg, protocol.Control):
+            if msg.command == "stop":
+                self.stopped = True
+
+    # -- the loop -------------------------------------------------------------------------
+    def run(self) -> int:
+        while not (self.stop.is_set() or self.stopped):
+            try:
+                kind, data = self.q.get(timeout=POLL_S)
+            except queue.Empty:
+                continue
+            self._on(kind, data)
+            self._advance()
+        log.info("robot %d: stopped at tick %d (%d packets rejected, %d withheld)", self.me,
+                 self.next_tick, self.rejected, self.withheld)
+        return 0
+
+    def _advance(self) -> None:
+        if self.awaiting is not None:
+            k, res = self.awaiting
+            end = self.sensed.get(k + 1)
+            if end is None:
+                return
+            self._announce(k, res, end)
+        k = self.next_tick
+        if self.latest_tick < k:
+            return  # the world has not started tick k
+        if self.realtime:
+            k = self.latest_tick  # a robot that fell behind joins the current tick
+            sensed = self.sensed.get(k) or self.sensed.get(max(self.sensed, default=-1))
+            if sensed is None:
+                return
+        else:
+            sensed = self.sensed.get(k)
+            if sensed is None or (k > 0 and k - 1 not in self.finals):
+                return
+        self._step(k, sensed)
+
+    def _step(self, k: int, sensed: State) -> None:
+        cfg = self.cfg
+        inbox = assemble_inbox(self.me, k, cfg.roster, self.pending)
+        self.pending = []
+        self.finals.discard(k - 1)
+        for sender, why in inbox.rejected:
+            self.rejected += 1
+            log.info("robot %d tick %d: rejected packet from %s: %s", self.me, k, sender, why)
+        st = self.state if self.state.tick == k else replace(self.state, tick=k)
+        res = step(cfg, st, inbox.packets, sensed, tick_rng(self.seed, self.me, k))
+        self.bus.put(self.k_decision, protocol.encode(
+            decision_message(k, self.me, sensed, res, inbox.packets, len(inbox.rejected))))
+        self.bus.put(self.k_cmd, protocol.encode(protocol.Command(k, self.me, int(res.applied))))
+        self.awaiting = (k, res)
+        for t in [t for t in self.sensed if t < k]:
+            del self.sensed[t]
+
+    def _announce(self, k: int, res: StepResult, end: State) -> None:
+        """Step 5: broadcast the packet only when the world carried out the predicted motion."""
+        if end == res.state.state:
+            self.bus.put(self.k_packet, encode_packet(res.packet))
+        else:
+            self.withheld += 1
+            why = f"world reports {end}, expected {res.state.state}"
+            log.info("robot %d tick %d: packet withheld: %s", self.me, k, why)
+            self.bus.put(self.k_withheld, protocol.encode(protocol.Withheld(k, self.me, why)))
+        self.state = res.state
+        self.awaiting = None
+        self.next_tick = k + 1
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--id", type=int, required=True, help="robot id (1-based, as in the scenario)")
+    p.add_argument("--realtime", action="store_true",
+                   help="follow the world's wall-clock ticks instead of lock-step")
+    add_scenario_args(p)
+    add_connection_args(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    die_with_parent()
+    setup_logging(args.log_level, f"robot-{args.id}")
+    sc = scenario_from_args(args)
+    if args.id not in sc.roster:
+        raise UserError("--id", f"{args.id} is not a robot of {sc.name} (robots {list(sc.roster)})")
+    spec = next(r for r in sc.robots if r.robot_id == args.id)
+    cfg = robot_configs(sc, args.shield)[args.id]
+    cfg.controller  # build the D table before going live
+    stop = StopFlag().install()
+    bus = open_bus(args, f"robot-{args.id}")
+    try:
+        return RobotProcess(bus, cfg, (spec.start, spec.heading), args.seed, args.realtime, stop).run()
+    finally:
+        bus.close()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m robot_agent", description=__doc__.split("\n\n")[0])
+    add_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_component(lambda: run(build_parser().parse_args(argv)))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
