@@ -51,4 +51,9 @@ def check_tick(tick: int, before: Mapping[int, Cell], after: Mapping[int, Cell],
         for j, p in sent_prev.items():
             if j != i and after[i] in p.blocked:
                 out.append(Violation(tick, "entered a cell blocked by another robot", (i, j), (after[i],)))
+        for j in before:
+            if j != i and after[i] == before[j] and not (after.get(j) == before[i]):
+                out.append(Violation(tick, "entered a cell occupied at the start of the tick", (i, j), (after[i],)))
+            if j != i and after[i] == announced.get(j) and after[i] != before[j]:
+                out.append(Violation(tick, "entered a cell another robot announced", (i, j), (after[i],)))
     return out

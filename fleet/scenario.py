@@ -206,6 +206,9 @@ def _positive(d: dict, key: str, default: float, origin: str, allow_zero: bool =
 
 def validate(sc: Scenario, origin: str = "scenario") -> None:
     """Eq. 31 and the robots' starts and targets: free, distinct and reachable."""
+    if not sc.r_d > 0:
+        raise UserError(f"{origin}: robot_radius", f"must be positive, got {sc.r_d} (a point robot has no "
+                        "negative barrier on an occupied cell, Eq. 32)")
     if not sc.g > 2 * (sc.r_d + sc.e):
         raise UserError(f"{origin}: grid", f"g = {sc.g} must exceed 2(r_d + e) = {2 * (sc.r_d + sc.e):.4f} (Eq. 31)")
     starts: dict[Cell, int] = {}

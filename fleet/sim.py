@@ -30,6 +30,18 @@ def robot_configs(sc: Scenario, shield: str, **params) -> dict[int, RobotConfig]
                                     shield, sc.r_d, sc.e, **params) for r in sc.robots}
 
 
+def inbox_complete(me: int, tick: int, roster, delivered) -> bool:
+    """The monitor's own view of completeness: exactly one copy from every other robot's tick-1 packet.
+
+    Independent of the robot's ``dropout`` flag, so a step that misjudges its inbox is caught.
+    """
+    counts: dict[int, int] = {}
+    for p in delivered:
+        if p.tick == tick - 1:
+            counts[p.sender] = counts.get(p.sender, 0) + 1
+    return all(counts.get(j) == 1 for j in roster if j != me)
+
+
 def decision_message(tick: int, rid: int, sensed: tuple, res: StepResult, inbox, rejected: int
                      ) -> protocol.Decision:
     """The recorded form of one step (shared by the simulation and the robot process)."""
@@ -136,7 +148,7 @@ class FleetSim:
             res.avoidance_trajectories += r.event in ("avoidance", "yield")
         after = {i: r.state.cell for i, r in results.items()}
         announced = {i: self.states[i].announced for i in sc.roster}
-        complete = {i: not r.dropout for i, r in results.items()}
+        complete = {i: inbox_complete(i, k, sc.roster, self.pending[i]) for i in sc.roster}
         for v in check_tick(k, before, after, announced, complete, self.sent_prev):
             res.violations.append(v)
             self._emit(keys.EVENT, protocol.Event(k, v.kind, v.robots, v.cells))
@@ -180,15 +192,15 @@ class FleetSim:
             rows.append((i, x, y, heading_angle(s.heading), s.cell[0], s.cell[1], s.heading))
         return protocol.Poses(self.tick, tuple(rows))
 
-    def _joint_key(self) -> int:
+    def _joint_key(self) -> tuple:
         """The joint state with tick counters removed: a repeat proves a cycle (alpha, no loss)."""
         states = tuple(replace(s, tick=0, seq=0) for s in self.states.values())
         pending = tuple(tuple(replace(p, tick=0, seq=0) for p in ps) for ps in self.pending.values())
-        return hash((states, pending))
+        return (states, pending)  # kept whole, not hashed: a hash collision would fake a proof
 
     def run(self, max_ticks: int, on_tick: Callable[["FleetSim"], None] | None = None) -> SimResult:
         """Tick until all arrive, a provable deadlock (repeated joint state), or ``max_ticks``."""
-        seen: set[int] = set()
+        seen: set[tuple] = set()
         det = self._deterministic()
         res = self.result
         while self.tick < max_ticks:

@@ -53,7 +53,7 @@ class Packet:
             raise PacketError(f"packet schema version {m.get('v')!r}, expected {SCHEMA_VERSION}")
         try:
             return Packet(sender=_int(m, "s"), tick=_int(m, "k"), seq=_int(m, "q"),
-                          cell=_cell(m["c"], "c"), heading=_int(m, "h") % 4,
+                          cell=_cell(m["c"], "c"), heading=_heading(m),
                           next_cell=_cell(m["n"], "n"), blocked=_cells(m["b"], "b"),
                           path=_cells(m["t"], "t"), waiting=_bool(m, "w"), arrived=_bool(m, "a"))
         except KeyError as exc:
@@ -83,6 +83,13 @@ def _int(m: dict, k: str) -> int:
     if not isinstance(v, int) or isinstance(v, bool):
         raise PacketError(f"packet field {k!r} is not an integer")
     return v
+
+
+def _heading(m: dict) -> int:
+    h = _int(m, "h")
+    if not 0 <= h <= 3:
+        raise PacketError(f"packet field 'h' is not a heading 0..3: {h}")
+    return h
 
 
 def _bool(m: dict, k: str) -> bool:

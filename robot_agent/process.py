@@ -164,7 +164,8 @@ class RobotProcess:
         for sender, why in inbox.rejected:
             self.rejected += 1
             log.info("robot %d tick %d: rejected packet from %s: %s", self.me, k, sender, why)
-        st = self.state if self.state.tick == k else replace(self.state, tick=k)
+        # skipped ticks (realtime): no packet of tick k-1 went out, so nothing is announced for k
+        st = self.state if self.state.tick == k else replace(self.state, tick=k, announced=None)
         res = step(cfg, st, inbox.packets, sensed, tick_rng(self.seed, self.me, k))
         self.bus.put(self.k_decision, protocol.encode(
             decision_message(k, self.me, sensed, res, inbox.packets, len(inbox.rejected))))

@@ -58,6 +58,12 @@ class RobotConfig:
     accept_prob: float = 0.1   # Algorithm 3's rand() % 10 == 0
     yield_hold: int = 30       # max ticks a yielding goal-parked robot waits aside
 
+    def __post_init__(self) -> None:
+        if not self.r_d > 0 or self.e < 0:
+            raise ValueError(f"robot radius must be > 0 and position error >= 0 (r_d={self.r_d}, e={self.e})")
+        if self.shield not in (ALPHA, BETA):
+            raise ValueError(f"shield must be {ALPHA!r} or {BETA!r}, got {self.shield!r}")
+
     @property
     def controller(self) -> DijkstraController:
         return controller_for(self.grid, self.target, self.target_heading)
@@ -104,7 +110,7 @@ class StepResult:
     overridden: bool
     dropout: bool
     reason: str                       # why a wanted translation was held ('' if none)
-    event: str                        # 'avoidance', 'yield', 'discard' or ''
+    event: str                        # 'avoidance', 'yield', 'discard', 'replan' or ''
     packet: Packet
     state: RobotState
     trajectory: tuple[State, ...] = field(default=())
@@ -173,7 +179,7 @@ def _plan_path(cfg: RobotConfig, st: RobotState) -> tuple[Cell, ...]:
 
 
 def _deadlock_suspect(cfg: RobotConfig, st: RobotState, me: State, wanted: Input, reason: str,
-                      info: Others, inbox: Mapping[int, Packet], complete: bool) -> bool:
+                      inbox: Mapping[int, Packet], complete: bool) -> bool:
     """A held translation with a complete inbox, or a goal-parked robot on a waiting robot's path."""
     if not complete:
         return False
@@ -194,55 +200,86 @@ def _try_avoid(cfg: RobotConfig, st: RobotState, me: State, info: Others,
     return traj
 
 
+def _resync_state(cfg: RobotConfig, state: RobotState, me: State, info: Others) -> tuple[RobotState, str]:
+    """Step 1's bookkeeping: adopt the sensed state, release passed trajectory cells, Eq. 39's discard.
+
+    A sensed state other than the predicted one means the motion did not happen and the packet of
+    tick k-1 was withheld, so nothing was announced: commitment forbids any translation now.
+    """
+    announced = state.announced if me == state.state else None
+    st = replace(state, cell=me[0], heading=me[1], announced=announced,
+                 trajectory=_resync(state.trajectory, me))
+    event = ""
+    if len(st.trajectory) == 1:
+        st = replace(st, trajectory=())  # temporal destination reached: resume D
+    if st.trajectory and st.blocked & info.blocked:
+        st, event = replace(st, trajectory=()), "discard"  # Eq. 39, second case: hold
+    if st.yielding and not st.trajectory:
+        st = replace(st, aside_ticks=st.aside_ticks + 1)
+        if cfg.target not in info.paths or st.aside_ticks >= cfg.yield_hold:
+            st = replace(st, yielding=False, aside_ticks=0)
+    return st, event
+
+
+def _wait_streak(cfg: RobotConfig, st: RobotState, suspect: bool, complete: bool, event: str) -> int:
+    """Consecutive held ticks with a complete inbox (ticks with a dropout neither count nor reset)."""
+    if event == "discard":
+        return cfg.patience - 1  # Sec. IV-C: another trajectory is generated at the next time step
+    if suspect:
+        return min(st.wait_streak + 1, cfg.patience)
+    return st.wait_streak if not complete else 0
+
+
+def _deadlock_avoidance(cfg: RobotConfig, st: RobotState, me: State, info: Others, wanted: Input,
+                        reason: str, rng: random.Random) -> tuple[RobotState, str, Input]:
+    """Shield beta on a possible deadlock (complete inbox, ``patience`` held ticks).
+
+    Stuck on its own trajectory: drop it and replan at the next tick.  Otherwise random
+    triggering and Algorithm 3; a goal-parked robot's trajectory is a yield (DESIGN.md 4).
+    """
+    if st.trajectory:
+        return replace(st, trajectory=(), wait_streak=cfg.patience - 1), "replan", Input.STAY
+    traj = _try_avoid(cfg, st, me, info, rng)
+    if not traj:
+        return st, "", wanted
+    parked = not reason
+    st = replace(st, trajectory=traj, wait_streak=0, yielding=st.yielding or parked, aside_ticks=0)
+    return st, "yield" if parked else "avoidance", trajectory_input(traj)
+
+
+def _advance(cfg: RobotConfig, st: RobotState, me: State, applied: Input, info: Others) -> RobotState:
+    """Step 4: the successor state if the motion succeeds, trajectory cells released once left."""
+    nxt = intended(me, applied)
+    traj = st.trajectory
+    if len(traj) > 1 and traj[1] == nxt:
+        traj = traj[1:]
+    if len(traj) == 1:
+        traj = ()
+    new = replace(st, tick=st.tick + 1, cell=nxt[0], heading=nxt[1], trajectory=traj, seq=st.seq + 1)
+    return replace(new, announced=_announce(cfg, new, info))
+
+
 def step(cfg: RobotConfig, state: RobotState, inbox: Mapping[int, Packet], sensed: State,
          rng: random.Random) -> StepResult:
     """One tick of the five-step loop; see the module docstring."""
     me = sensed
     complete = cfg.others <= inbox.keys()
     info = knowledge({j: p for j, p in inbox.items() if j in cfg.others})
-    beta = cfg.shield == BETA
-    st = replace(state, cell=me[0], heading=me[1], trajectory=_resync(state.trajectory, me))
-    event = ""
-    if st.trajectory and len(st.trajectory) == 1:
-        st = replace(st, trajectory=())  # temporal destination reached: resume D
-    if st.trajectory and st.blocked & info.blocked:
-        st, event = replace(st, trajectory=(), wait_streak=0), "discard"  # Eq. 39, second case
-    if st.yielding and not st.trajectory:
-        st = replace(st, aside_ticks=st.aside_ticks + 1)
-        if cfg.target not in info.paths or st.aside_ticks >= cfg.yield_hold:
-            st = replace(st, yielding=False, aside_ticks=0)
-    u_ctl = cfg.controller.input(me)
+    st, event = _resync_state(cfg, state, me, info)
     wanted = Input.STAY if event == "discard" else _wanted(cfg, st, me, info)
     reason = _check(cfg, st, me, wanted, info, complete)
-    suspect = _deadlock_suspect(cfg, st, me, wanted, reason, info, inbox, complete)
-    streak = min(st.wait_streak + 1, cfg.patience) if suspect else (st.wait_streak if not complete else 0)
-    st = replace(st, wait_streak=streak)
-    if beta and not event and streak >= cfg.patience:
-        if st.trajectory:
-            st, event = replace(st, trajectory=(), wait_streak=0), "discard"  # stuck on it: replan
-        else:
-            traj = _try_avoid(cfg, st, me, info, rng)
-            if traj:
-                parked = not reason
-                st = replace(st, trajectory=traj, wait_streak=0, yielding=st.yielding or parked,
-                             aside_ticks=0)
-                event = "yield" if parked else "avoidance"
-                wanted = trajectory_input(traj)
-                reason = _check(cfg, st, me, wanted, info, complete)
+    suspect = _deadlock_suspect(cfg, st, me, wanted, reason, inbox, complete)
+    st = replace(st, wait_streak=_wait_streak(cfg, st, suspect, complete, event))
+    if cfg.shield == BETA and complete and not event and st.wait_streak >= cfg.patience:
+        st, event, wanted = _deadlock_avoidance(cfg, st, me, info, wanted, reason, rng)
+        reason = _check(cfg, st, me, wanted, info, complete)
     applied = Input.STAY if reason else wanted
-    nxt_state = intended(me, applied)
-    traj_after = st.trajectory
-    if traj_after and len(traj_after) > 1 and traj_after[1] == nxt_state:
-        traj_after = traj_after[1:]
-    if len(traj_after) == 1:
-        traj_after = ()
-    new = replace(st, tick=st.tick + 1, cell=nxt_state[0], heading=nxt_state[1],
-                  trajectory=traj_after, seq=st.seq + 1)
-    new = replace(new, announced=_announce(cfg, new, info))
+    new = _advance(cfg, st, me, applied, info)
+    waiting = (bool(reason) and wanted.is_translation) or (bool(new.trajectory) and not new.yielding)
     packet = Packet(sender=cfg.robot_id, tick=state.tick, seq=new.seq, cell=new.cell,
                     heading=new.heading, next_cell=new.announced, blocked=tuple(sorted(new.blocked)),
-                    path=_plan_path(cfg, new), waiting=bool(reason) and wanted.is_translation,
-                    arrived=cfg.controller.at_goal(nxt_state))
+                    path=_plan_path(cfg, new), waiting=waiting, arrived=cfg.controller.at_goal(new.state))
+    u_ctl = cfg.controller.input(me)
     return StepResult(controller_input=u_ctl, applied=applied, overridden=applied != u_ctl,
                       dropout=not complete, reason=reason, event=event, packet=packet, state=new,
                       trajectory=st.trajectory)

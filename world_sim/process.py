@@ -81,6 +81,7 @@ class WorldProcess:
         self.decisions: dict[int, dict[int, protocol.Decision]] = {}
         self.digests: dict[int, dict[int, int]] = {}
         self.delivered: set[int] = set()
+        self.links: dict[int, dict[tuple[int, int], int]] = {}  # tick -> (sender, receiver) -> copies
         self.settings: dict | None = None
         self.det = False
         self.seen: set[tuple[int, ...]] = set()
@@ -151,6 +152,8 @@ class WorldProcess:
 
     def _count_delivery(self, msg: protocol.Delivery) -> None:
         res = self.result
+        self.links[msg.tick] = {(s, r): copies for s, r, copies, reason in msg.links if reason != "withheld"}
+        self.links.pop(msg.tick - 3, None)
         for _, _, copies, reason in msg.links:
             if reason == "withheld":
                 self.withheld += 1
@@ -158,6 +161,17 @@ class WorldProcess:
             res.packets_sent += 1
             res.packets_dropped += copies == 0
         self.delivered.add(msg.tick)
+
+    def _complete(self, k: int, i: int, decs: dict) -> bool:
+        """The monitor's own completeness view from the relay's Delivery(k-1), not the robot's flag.
+
+        Exactly one copy from every other robot must have been delivered to ``i``.  Realtime runs
+        may execute tick k before Delivery(k-1) is in; the robot's own report is used then.
+        """
+        rows = self.links.get(k - 1)
+        if rows is None:
+            return k > 0 and i in decs and not decs[i].dropout and self.realtime
+        return all(rows.get((j, i)) == 1 for j in self.roster if j != i)
 
     def _on_netem(self, msg: protocol.NetemState) -> None:
         if self.settings is None:
@@ -317,7 +331,7 @@ class WorldProcess:
         after = {i: s[0] for i, s in after_states.items()}
         last = self._last_decisions(k)  # each robot's latest step before tick k
         announced = {i: (last[i].next_cell if i in last else None) for i in self.roster}
-        complete = {i: (i in decs and not decs[i].dropout) for i in self.roster}
+        complete = {i: self._complete(k, i, decs) for i in self.roster}
         sent_prev = {i: Packet(i, d.tick, 0, d.cell, d.heading, d.next_cell, d.blocked)
                      for i, d in last.items()}
         found = check_tick(k, before, after, announced, complete, sent_prev)
