@@ -1,0 +1,55 @@
+"""Helpers shared by ``fleet bench synthesis`` and ``fleet bench fleet``: benchmark maps, peak memory.
+
+The MAPF benchmark maps are not part of the package: they live in ``../shared/maps/`` relative to
+the project root (the repository checkout), or wherever ``--maps-dir`` points.
+"""
+from __future__ import annotations
+
+import os
+import resource
+from pathlib import Path
+
+from fleet.errors import UserError
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_MAPS_DIR = PROJECT_ROOT.parent / "shared" / "maps"
+
+
+def maps_dir(path: str | None = None) -> Path:
+    """The benchmark maps directory; UserError naming ``--maps-dir`` when it does not exist."""
+    d = Path(path) if path else DEFAULT_MAPS_DIR
+    if not d.is_dir():
+        raise UserError("--maps-dir", f"{d} is not a directory; the MAPF benchmark maps are expected in "
+                        f"../shared/maps relative to the project root ({PROJECT_ROOT})")
+    return d
+
+
+def map_file(name: str, path: str | None = None) -> Path:
+    """``<maps dir>/<name>.map``; UserError naming the file when it is missing."""
+    f = maps_dir(path) / f"{name}.map"
+    if not f.is_file():
+        raise UserError(str(f), "benchmark map not found")
+    return f
+
+
+def rss_mb() -> float:
+    """Current resident set size of this process [MB] (Linux /proc, else the peak)."""
+    try:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+    except OSError:  # pragma: no cover - not Linux
+        return peak_rss_mb()
+
+
+def vm_size_bytes() -> int:
+    """Current virtual address space of this process [bytes] (0 when unknown)."""
+    try:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+    except OSError:  # pragma: no cover - not Linux
+        return 0
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process so far [MB] (``ru_maxrss`` is in KiB on Linux)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

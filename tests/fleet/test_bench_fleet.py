@@ -1,0 +1,74 @@
+"""``fleet bench fleet``: the CI-sized matrix keeps every invariant; bad options exit 2 naming them."""
+from __future__ import annotations
+
+import argparse
+import json
+
+import pytest
+
+from fleet import bench_fleet
+from fleet.bench_fleet import Job, aggregate, markdown, matrix_from_args, run_matrix
+from fleet.cli import main
+
+
+def quick_jobs() -> list[Job]:
+    args = argparse.Namespace(quick=True, maps=None, sizes=None, drops=None, seeds=None, max_ticks=None,
+                              max_ticks_cap=4000, stall_ticks=300, workers=1)
+    maps, sizes, drops, seeds = matrix_from_args(args)
+    assert (len(maps), sizes, len(drops), seeds) == (2, (8,), 2, 3)
+    return [Job(m, n, d, s, None, 4000, 300, None) for m in maps for n in sizes for d in drops for s in range(seeds)]
+
+
+def test_quick_matrix_has_zero_invariant_violations() -> None:
+    runs = run_matrix(quick_jobs(), workers=1, progress=False)
+    assert len(runs) == 12
+    for r in runs:
+        assert r["violations"] == 0, r["violation_examples"]
+        assert r["latency"].size == r["ticks"] * r["robots"]  # one sample per robot-tick
+        assert r["lb_makespan"] > 0
+        if r["all_arrived"]:
+            assert r["makespan"] > r["lb_makespan"]  # nobody translates at tick 0
+            assert r["sum_of_costs"] >= r["lb_sum_of_costs"]
+    cells = aggregate(runs)
+    assert len(cells) == 4 and all(c["violations"] == 0 and c["seeds"] == 3 for c in cells)
+    table = markdown(cells)
+    assert table.count("\n") == 2 + len(cells) and "random-32-32-20" in table
+
+
+def test_cli_writes_json_markdown_and_plot(tmp_path, capsys) -> None:
+    assert main(["bench", "fleet", "--maps", "warehouse", "--sizes", "4", "--drops", "0", "--seeds", "1",
+                 "--workers", "1", "--json", "--out", str(tmp_path)]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    (cell,) = doc["cells"]
+    assert cell["map"] == "warehouse" and cell["robots"] == 4 and cell["violations"] == 0
+    assert {"success_rate", "makespan_ratio", "soc_ratio", "latency_median_ms", "latency_p99_ms",
+            "deadlocks", "ticks", "robots_arrived"} <= cell.keys()
+    assert (tmp_path / "fleet.json").exists() and (tmp_path / "fleet.md").exists()
+    assert (tmp_path / "fleet.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize("args, option", [
+    (["--maps", "nope"], "--maps"),
+    (["--sizes", "0"], "--sizes"),
+    (["--sizes", "x"], "--sizes"),
+    (["--drops", "1.5"], "--drops"),
+    (["--seeds", "0"], "--seeds"),
+    (["--max-ticks", "0"], "--max-ticks"),
+    (["--stall-ticks", "-1"], "--stall-ticks"),
+    (["--workers", "0"], "--workers"),
+    (["--maps", "empty-32-32", "--maps-dir", "{missing}"], "--maps-dir"),
+    (["--maps", "warehouse", "--sizes", "100000"], "--robots"),
+])
+def test_bad_options_exit_2_naming_the_option(args, option, capsys, tmp_path) -> None:
+    args = [a.format(missing=tmp_path / "no-such-dir") for a in args]
+    assert main(["bench", "fleet", *args]) == 2
+    err = capsys.readouterr().err
+    assert option in err and "Traceback" not in err
+
+
+def test_instrumented_restores_the_simulation() -> None:
+    import fleet.sim as fsim
+    before = (fsim.step, fsim.protocol)
+    with bench_fleet.instrumented():
+        assert fsim.step is not before[0]
+    assert (fsim.step, fsim.protocol) == before
