@@ -51,5 +51,22 @@ def vm_size_bytes() -> int:
 
 
 def peak_rss_mb() -> float:
-    """Peak resident set size of this process so far [MB] (``ru_maxrss`` is in KiB on Linux)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    """Peak resident set size of this process [MB]: ``VmHWM`` (since :func:`reset_peak`), else ru_maxrss."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:  # pragma: no cover - not Linux
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # pragma: no cover
+
+
+def reset_peak() -> bool:
+    """Reset the peak resident set size to the current one (Linux ``clear_refs``); False if unsupported."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        return True
+    except OSError:  # pragma: no cover - not Linux or not permitted
+        return False

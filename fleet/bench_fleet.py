@@ -23,11 +23,6 @@ contract starving every robot: with drop p a robot sees a complete inbox with pr
 The D tables are built before the run starts (as a robot process does before its first tick)
 and then frozen out of the garbage collector's generations (``gc.freeze``), so the latency
 percentiles measure decisions rather than the collector walking 64 tables.
-
-The benchmark never records: the worker processes replace the recording-message encoder of
-:mod:`fleet.sim` by a no-op (without a sink FleetSim discards those messages anyway; at 64
-robots serialising each tick's N(N-1)-row delivery message costs more than all the robots'
-decisions).
 """
 from __future__ import annotations
 
@@ -154,9 +149,9 @@ _LAT: list[float] = []
 
 @contextmanager
 def instrumented():
-    """Time every ``step()`` FleetSim makes and skip its recording encoder (no sink here)."""
+    """Time every ``step()`` FleetSim makes (``time.perf_counter`` around the call) into ``_LAT``."""
     import fleet.sim as fsim
-    orig_step, orig_proto = fsim.step, fsim.protocol
+    orig_step = fsim.step
     perf = time.perf_counter
 
     def timed(*a):
@@ -165,19 +160,11 @@ def instrumented():
         _LAT.append(perf() - t)
         return r
 
-    class _NoEncode:
-        def __getattr__(self, name):
-            return getattr(orig_proto, name)
-
-        @staticmethod
-        def encode(msg) -> bytes:
-            return b""
-
-    fsim.step, fsim.protocol = timed, _NoEncode()
+    fsim.step = timed
     try:
         yield
     finally:
-        fsim.step, fsim.protocol = orig_step, orig_proto
+        fsim.step = orig_step
 
 
 def run_job(job: Job) -> dict:

@@ -16,8 +16,11 @@ subprocess, so its seconds and peak memory are clean:
 
 The AS-Shield column continues with a sparse sequence up to ``--max-n`` robots; beyond the 51
 free cells of the paper map it uses ``--large-map`` (default ``empty-32-32`` of the benchmark
-maps, 1024 free cells).  Peak MB is the peak resident set size above the subprocess's resident
-size at the start of the measurement.  ``paper_*`` are Fig. 10's formulas
+maps, 1024 free cells).  Seconds are those of a first, untraced build; peak MB is the peak of
+the Python and numpy allocations (``tracemalloc``) of a second build after the caches are
+cleared.  ``composed_rss_mb``/``shield_rss_mb`` add the growth of the resident set size during the
+first build (the kernel's high-water mark ``VmHWM``, reset through ``/proc/self/clear_refs``;
+reused allocator arenas make it undercount small builds).  ``paper_*`` are Fig. 10's formulas
 ``P(F, N)`` and ``5^N P(F, N)`` on the row's map (:func:`fleet.bench_states.fig10_rows`).
 """
 from __future__ import annotations
@@ -31,7 +34,7 @@ import sys
 import time
 from pathlib import Path
 
-from fleet.bench_common import map_file, peak_rss_mb, rss_mb, vm_size_bytes
+from fleet.bench_common import map_file, peak_rss_mb, reset_peak, rss_mb, vm_size_bytes
 from fleet.bench_states import fig10_rows
 from fleet.errors import UserError
 from fleet.scenario import load_map_file, load_scenario
@@ -125,20 +128,41 @@ def child_main() -> None:
             raise TimeoutError
         signal.signal(signal.SIGALRM, _alarm)
         signal.setitimer(signal.ITIMER_REAL, float(spec["budget_s"]))
+    def build() -> dict:
+        if spec["kind"] == "composed":
+            return measure_composed(grid, targets, spec["model"])
+        return measure_shield(grid, targets)
+
+    reset_peak()
     base = rss_mb()
     t0 = time.perf_counter()
     try:
-        if spec["kind"] == "composed":
-            out = measure_composed(grid, targets, spec["model"])
-        else:
-            out = measure_shield(grid, targets)
+        out = build()  # the timed pass
         out["status"] = "ok"
     except MemoryError:
         out = {"status": "memory budget", "seconds": time.perf_counter() - t0}
     except TimeoutError:
         out = {"status": "time budget", "seconds": time.perf_counter() - t0}
     signal.setitimer(signal.ITIMER_REAL, 0)
-    out["peak_mb"] = max(0.0, peak_rss_mb() - base)
+    out["rss_mb"] = max(0.0, peak_rss_mb() - base)
+    out["peak_mb"] = out["rss_mb"]
+    if out["status"] == "ok":  # the traced pass: Python and numpy allocations, caches cleared
+        import gc
+        import tracemalloc
+
+        from robot_agent.controller import move_graph
+        move_graph.cache_clear()
+        gc.collect()
+        if spec.get("budget_s"):
+            signal.setitimer(signal.ITIMER_REAL, 2 * out["seconds"] + 10)
+        tracemalloc.start()
+        try:
+            build()
+            out["peak_mb"] = tracemalloc.get_traced_memory()[1] / 2 ** 20
+        except (MemoryError, TimeoutError):  # pragma: no cover - keep the resident-size figure
+            pass
+        tracemalloc.stop()
+        signal.setitimer(signal.ITIMER_REAL, 0)
     sys.stdout.write(json.dumps(out))
 
 
@@ -147,7 +171,7 @@ def run_child(spec: dict, budget_s: float | None) -> dict:
     code = "from fleet.bench_synthesis import child_main; child_main()"
     try:
         p = subprocess.run([sys.executable, "-c", code], input=json.dumps(spec), capture_output=True,
-                           text=True, timeout=(budget_s + 60) if budget_s else None)
+                           text=True, timeout=(3 * budget_s + 60) if budget_s else None)
     except subprocess.TimeoutExpired:
         return {"status": "time budget", "seconds": budget_s, "peak_mb": None}
     if p.returncode != 0 or not p.stdout.strip():
@@ -215,7 +239,7 @@ def cmd_synthesis(args: argparse.Namespace) -> int:
                             "composed_defined": c["defined"], "composed_safe": c["safe"],
                             "composed_edges": c["edges"], "composed_domain": c["domain"],
                             "composed_seconds": round(c["seconds"], 4),
-                            "composed_peak_mb": round(c["peak_mb"], 2)})
+                            "composed_peak_mb": round(c["peak_mb"], 3), "composed_rss_mb": round(c["rss_mb"], 3)})
             else:
                 composed_alive = False
                 row["composed_spent_seconds"] = c.get("seconds")
@@ -224,7 +248,8 @@ def cmd_synthesis(args: argparse.Namespace) -> int:
         if s["status"] != "ok":  # pragma: no cover - the shield tables are small
             raise RuntimeError(f"AS-Shield measurement failed at N={n}: {s}")
         row.update({"shield_states": s["states"], "shield_transitions": s["transitions"],
-                    "shield_seconds": round(s["seconds"], 4), "shield_peak_mb": round(s["peak_mb"], 2)})
+                    "shield_seconds": round(s["seconds"], 4), "shield_peak_mb": round(s["peak_mb"], 3),
+                    "shield_rss_mb": round(s["rss_mb"], 3)})
         if row["composed_states"] is not None:
             row["ratio_states"] = row["composed_states"] / row["shield_states"]
             row["ratio_transitions"] = row["composed_transitions"] / row["shield_transitions"]
@@ -258,6 +283,10 @@ def big(x: int | float | None) -> str:
     return f"{s[0]}.{s[1:3]}e{len(s) - 1}"
 
 
+def _mb(x: float) -> str:
+    return f"{x:.2f}" if x < 10 else f"{x:.0f}"
+
+
 def print_table(rows: list[dict], args: argparse.Namespace, out) -> None:
     """The rows as a Markdown table (also readable on a terminal)."""
     print(f"Synthesis: conventional composed ({args.model} model) vs AS-Shields; budget "
@@ -274,14 +303,14 @@ def print_table(rows: list[dict], args: argparse.Namespace, out) -> None:
         cells = [str(r["n"]), r["map"].split(" ")[0], big(r["paper_states"]), big(r["paper_transitions"])]
         if comp == "ok":
             cells += [big(r["composed_states"]), big(r["composed_transitions"]), f"{r['composed_seconds']:.3f}",
-                      f"{r['composed_peak_mb']:.1f}"]
+                      _mb(r['composed_peak_mb'])]
         elif comp == "not run":
             cells += ["-"] * 4
         else:
             spent = r.get("composed_spent_seconds")
             cells += [f"over {comp}" + (f" after {spent:.0f} s" if spent else ""), "-", "-", "-"]
         cells += [big(r["shield_states"]), big(r["shield_transitions"]), f"{r['shield_seconds']:.4f}",
-                  f"{r['shield_peak_mb']:.1f}"]
+                  _mb(r['shield_peak_mb'])]
         cells += ([f"{r['ratio_states']:.3g}", f"{r['ratio_transitions']:.3g}", f"{r['ratio_seconds']:.3g}"]
                   if "ratio_states" in r else ["-"] * 3)
         table.append(cells)

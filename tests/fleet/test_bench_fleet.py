@@ -68,7 +68,7 @@ def test_bad_options_exit_2_naming_the_option(args, option, capsys, tmp_path) ->
 
 def test_instrumented_restores_the_simulation() -> None:
     import fleet.sim as fsim
-    before = (fsim.step, fsim.protocol)
+    before = fsim.step
     with bench_fleet.instrumented():
-        assert fsim.step is not before[0]
-    assert (fsim.step, fsim.protocol) == before
+        assert fsim.step is not before
+    assert fsim.step is before

@@ -96,3 +96,18 @@ def test_no_arguments_means_fleet_run_of_the_default_scenario(monkeypatch) -> No
     assert main([]) == 0
     assert seen and seen[0].command == "run" and seen[0].scenario is None
     assert seen[0].world == "physics" and not seen[0].realtime
+
+
+MAPS = __import__("pathlib").Path(__file__).resolve().parents[2].parent / "shared" / "maps"
+
+
+@pytest.mark.skipif(not MAPS.exists(), reason="shared maps not present")
+def test_32_robot_processes_on_random_32_32_20_complete_safely() -> None:
+    """Issue 5: the multi-process runtime at scale, same cells as fleet sim (kinematic, lock-step)."""
+    args = ("--map", str(MAPS / "random-32-32-20.map"), "--scen", str(MAPS / "random-32-32-20-random-1.scen"),
+            "--robots", "32")
+    s = fleet_run(*args, "--world", "kinematic")
+    assert s["collisions"] == 0 and s["robots"] == 32 and len(s["pids"]) >= 34
+    ref = sim_result(*args)
+    assert s["all_arrived"] == ref.all_arrived and s["ticks"] == ref.ticks
+    assert {int(k): [tuple(c) for c in v] for k, v in s["paths"].items()} == ref.paths
