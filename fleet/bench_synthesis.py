@@ -254,6 +254,7 @@ def cmd_synthesis(args: argparse.Namespace) -> int:
             row["ratio_states"] = row["composed_states"] / row["shield_states"]
             row["ratio_transitions"] = row["composed_transitions"] / row["shield_transitions"]
             row["ratio_seconds"] = row["composed_seconds"] / max(row["shield_seconds"], 1e-9)
+            row["ratio_mb"] = row["composed_peak_mb"] / max(row["shield_peak_mb"], 1e-9)
         rows.append(row)
         n = next_n(n, composed_alive, args.max_n)
     _progress("")
@@ -296,7 +297,7 @@ def print_table(rows: list[dict], args: argparse.Namespace, out) -> None:
     print(file=out)
     hdr = ["N", "map", "paper states", "paper trans.", "composed states", "composed trans.", "composed s",
            "composed MB", "shield states", "shield trans.", "shield s", "shield MB", "states ratio",
-           "trans. ratio", "seconds ratio"]
+           "trans. ratio", "seconds ratio", "MB ratio"]
     table = []
     for r in rows:
         comp = r["composed_status"]
@@ -311,11 +312,15 @@ def print_table(rows: list[dict], args: argparse.Namespace, out) -> None:
             cells += [f"over {comp}" + (f" after {spent:.0f} s" if spent else ""), "-", "-", "-"]
         cells += [big(r["shield_states"]), big(r["shield_transitions"]), f"{r['shield_seconds']:.4f}",
                   _mb(r['shield_peak_mb'])]
-        cells += ([f"{r['ratio_states']:.3g}", f"{r['ratio_transitions']:.3g}", f"{r['ratio_seconds']:.3g}"]
-                  if "ratio_states" in r else ["-"] * 3)
+        cells += ([f"{r['ratio_states']:.3g}", f"{r['ratio_transitions']:.3g}", f"{r['ratio_seconds']:.3g}",
+                   f"{r['ratio_mb']:.3g}"] if "ratio_states" in r else ["-"] * 4)
         table.append(cells)
     widths = [max(len(h), *(len(c[i]) for c in table)) for i, h in enumerate(hdr)]
     print("| " + " | ".join(h.ljust(w) for h, w in zip(hdr, widths)) + " |", file=out)
     print("|" + "|".join("-" * (w + 1) + ":" for w in widths) + "|", file=out)
     for c in table:
         print("| " + " | ".join(x.rjust(w) for x, w in zip(c, widths)) + " |", file=out)
+    print(file=out)
+    print("composed trans. = every (joint state, joint input) pair, 5^N per state; shield = N x (controller "
+          "table + shield state space), defined state-input pairs as transitions; s = first build, "
+          "MB = tracemalloc peak of a second build", file=out)
