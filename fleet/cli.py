@@ -28,10 +28,9 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="fleet", description="AS-Shield robot fleets: simulate, run, record, verify.")
-    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for name in COMMAND_MODULES:
+def register_modules(sub: argparse._SubParsersAction, names: tuple[str, ...]) -> None:
+    """Let each module in ``names`` add its subcommands; a module that is not installed is skipped."""
+    for name in names:
         try:
             mod = importlib.import_module(name)
         except ModuleNotFoundError as exc:
@@ -39,6 +38,11 @@ def build_parser() -> argparse.ArgumentParser:
                 raise
             continue
         mod.register(sub)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="fleet", description="AS-Shield robot fleets: simulate, run, record, verify.")
+    register_modules(p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser), COMMAND_MODULES)
     return p
 
 

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 
 BENCH_MODULES = (
     "fleet.bench_states",
@@ -14,13 +13,6 @@ BENCH_MODULES = (
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmarks: states, synthesis, fleet, runtime")
-    bsub = p.add_subparsers(dest="bench", metavar="BENCH", parser_class=type(p))
-    for name in BENCH_MODULES:
-        try:
-            mod = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name != name:
-                raise
-            continue
-        mod.register(bsub)
+    from fleet.cli import register_modules
+    register_modules(p.add_subparsers(dest="bench", metavar="BENCH", parser_class=type(p)), BENCH_MODULES)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
