@@ -8,7 +8,10 @@ processes).  Per cell of the matrix (map, robots, drop rate), over the seeds:
   abstraction, rotations included, others ignored (:func:`robot_agent.controller.shortest_lengths`);
   a run's ratios are ``makespan / max_i LB_i`` and ``SoC / sum_i LB_i`` (successful runs only);
 * ticks, and the decision latency per robot-tick (median and p99 of ``time.perf_counter`` around
-  every ``step()`` call, measured here by wrapping ``fleet.sim.step``, not in the core).
+  every ``step()`` call, measured here by wrapping ``fleet.sim.step``, not in the core), and the
+  same for the thread's CPU time (``time.thread_time``): on a shared machine a step that is
+  preempted takes a scheduler quantum (4 ms at 250 Hz) of wall time, which dominates the wall p99
+  as soon as the cores are oversubscribed; the CPU-time p99 does not see it.
 
 Starts and targets come from the map's ``.scen`` file where there is one (its first N agents, the
 same for every seed: the seed then drives loss and the shield's randomness) or from
@@ -145,19 +148,21 @@ class _Stall(Exception):
 
 
 _LAT: list[float] = []
+_CPU: list[float] = []
 
 
 @contextmanager
 def instrumented():
-    """Time every ``step()`` FleetSim makes (``time.perf_counter`` around the call) into ``_LAT``."""
+    """Time every ``step()`` FleetSim makes: wall time into ``_LAT``, the thread's CPU time into ``_CPU``."""
     import fleet.sim as fsim
     orig_step = fsim.step
-    perf = time.perf_counter
+    perf, cpu = time.perf_counter, time.thread_time
 
     def timed(*a):
-        t = perf()
+        c, t = cpu(), perf()
         r = orig_step(*a)
         _LAT.append(perf() - t)
+        _CPU.append(cpu() - c)
         return r
 
     fsim.step = timed
@@ -177,6 +182,7 @@ def run_job(job: Job) -> dict:
                           [(r.target, r.target_heading) for r in sc.robots])
     max_ticks = job.max_ticks or min(default_max_ticks(sc), job.max_ticks_cap)
     _LAT.clear()
+    _CPU.clear()
     stalled = False
     with instrumented():
         sim = FleetSim(sc, "beta", LossNetwork(job.seed, LinkSpec(job.drop)), job.seed)
@@ -201,6 +207,7 @@ def run_job(job: Job) -> dict:
         wall = time.perf_counter() - t0
         gc.unfreeze()
     lat = np.asarray(_LAT, dtype=np.float64)
+    cpu = np.asarray(_CPU, dtype=np.float64)
     ok = res.all_arrived
     return {"map": job.map, "robots": job.robots, "drop": job.drop, "seed": job.seed,
             "ticks": res.ticks, "max_ticks": max_ticks, "all_arrived": ok, "arrived": sum(res.arrived),
@@ -212,7 +219,7 @@ def run_job(job: Job) -> dict:
             "makespan_ratio": res.makespan / max(lb) if ok and max(lb) > 0 else None,
             "soc_ratio": res.sum_of_costs / sum(lb) if ok and sum(lb) > 0 else None,
             "avoidance_trajectories": res.avoidance_trajectories, "shield_overrides": res.shield_overrides,
-            "wall_seconds": wall, "latency": lat}
+            "wall_seconds": wall, "latency": lat, "cpu": cpu}
 
 
 # --- aggregation and output -----------------------------------------------------------------------
@@ -230,6 +237,7 @@ def aggregate(runs: list[dict]) -> list[dict]:
     out = []
     for (m, n, d), rs in sorted(cells.items(), key=lambda kv: (MAPS.index(kv[0][0]), kv[0][1], kv[0][2])):
         lat = np.concatenate([r["latency"] for r in rs]) if rs else np.empty(0)
+        cpu = np.concatenate([r["cpu"] for r in rs]) if rs else np.empty(0)
         robot_ticks = sum(r["ticks"] * r["robots"] for r in rs)
         out.append({
             "map": m, "robots": n, "drop": d, "seeds": len(rs),
@@ -250,6 +258,8 @@ def aggregate(runs: list[dict]) -> list[dict]:
             "latency_median_ms": float(np.median(lat) * 1e3) if lat.size else None,
             "latency_p99_ms": float(np.percentile(lat, 99) * 1e3) if lat.size else None,
             "latency_samples": int(lat.size),
+            "cpu_median_ms": float(np.median(cpu) * 1e3) if cpu.size else None,
+            "cpu_p99_ms": float(np.percentile(cpu, 99) * 1e3) if cpu.size else None,
             "robot_ticks_per_s": robot_ticks / max(1e-9, sum(r["wall_seconds"] for r in rs)),
             "violation_examples": [v for r in rs for v in r["violation_examples"]][:3],
         })
@@ -262,12 +272,14 @@ def _f(x, spec: str) -> str:
 
 def markdown(cells: list[dict]) -> str:
     hdr = ["map", "N", "drop", "seeds", "success", "arrived", "viol.", "deadl./stalled", "budget out",
-           "ticks", "makespan/LB", "SoC/LB", "avoid.", "lat. median ms", "lat. p99 ms"]
+           "ticks", "makespan/LB", "SoC/LB", "avoid.", "lat. median ms", "lat. p99 ms", "cpu median ms",
+           "cpu p99 ms"]
     rows = [[c["map"], str(c["robots"]), f"{c['drop']:g}", str(c["seeds"]), f"{c['success_rate']:.0%}",
              f"{c['robots_arrived']:.1f}/{c['robots']}", str(c["violations"]),
              f"{c['deadlocks']}/{c['stalled']}", str(c["budget_exhausted"]), _f(c["ticks"], ".0f"),
              _f(c["makespan_ratio"], ".2f"), _f(c["soc_ratio"], ".2f"), _f(c["avoidance_trajectories"], ".1f"),
-             _f(c["latency_median_ms"], ".3f"), _f(c["latency_p99_ms"], ".3f")] for c in cells]
+             _f(c["latency_median_ms"], ".3f"), _f(c["latency_p99_ms"], ".3f"), _f(c["cpu_median_ms"], ".3f"),
+             _f(c["cpu_p99_ms"], ".3f")] for c in cells]
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(hdr)]
     lines = ["| " + " | ".join(h.ljust(w) for h, w in zip(hdr, widths)) + " |",
              "|" + "|".join(("-" * (w + 2)) if i == 0 else ("-" * (w + 1) + ":") for i, w in enumerate(widths)) + "|"]
@@ -348,7 +360,7 @@ def cmd_fleet(args: argparse.Namespace) -> int:
             "stall_ticks": args.stall_ticks, "workers": args.workers,
             "wall_seconds": round(time.perf_counter() - t0, 1), "warehouse": WAREHOUSE}
     doc = {"config": meta, "cells": cells,
-           "runs": [{k: v for k, v in r.items() if k != "latency"} for r in runs]}
+           "runs": [{k: v for k, v in r.items() if k not in ("latency", "cpu")} for r in runs]}
     md = markdown(cells)
     if args.out:
         out = Path(args.out)

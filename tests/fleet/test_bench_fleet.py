@@ -24,7 +24,7 @@ def test_quick_matrix_has_zero_invariant_violations() -> None:
     assert len(runs) == 12
     for r in runs:
         assert r["violations"] == 0, r["violation_examples"]
-        assert r["latency"].size == r["ticks"] * r["robots"]  # one sample per robot-tick
+        assert r["latency"].size == r["cpu"].size == r["ticks"] * r["robots"]  # one sample per robot-tick
         assert r["lb_makespan"] > 0
         if r["all_arrived"]:
             assert r["makespan"] > r["lb_makespan"]  # nobody translates at tick 0
@@ -42,7 +42,7 @@ def test_cli_writes_json_markdown_and_plot(tmp_path, capsys) -> None:
     (cell,) = doc["cells"]
     assert cell["map"] == "warehouse" and cell["robots"] == 4 and cell["violations"] == 0
     assert {"success_rate", "makespan_ratio", "soc_ratio", "latency_median_ms", "latency_p99_ms",
-            "deadlocks", "ticks", "robots_arrived"} <= cell.keys()
+            "deadlocks", "ticks", "robots_arrived", "cpu_median_ms", "cpu_p99_ms"} <= cell.keys()
     assert (tmp_path / "fleet.json").exists() and (tmp_path / "fleet.md").exists()
     assert (tmp_path / "fleet.png").read_bytes()[:4] == b"\x89PNG"
 
