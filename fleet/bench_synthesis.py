@@ -204,6 +204,9 @@ def cmd_synthesis(args: argparse.Namespace) -> int:
     table3 = [(r.start, r.target, r.heading) for r in paper.robots]
     paper_free = len(paper_grid.free_cells())
     fig10 = {r["n"]: r for r in fig10_rows(paper_grid, min(args.max_n, paper_free))}
+    if args.max_n >= paper_free:  # fail fast (exit 2) on a missing large map, before any measurement
+        large_path = map_file(args.large_map, args.maps_dir)
+        large_grid = load_map_file(large_path)
     rows: list[dict] = []
     composed_alive = True
     n: int | None = 1

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import random
+from functools import lru_cache
 from itertools import combinations, permutations, product
 
 import pytest
@@ -17,9 +18,15 @@ FIG10 = {1: (51, 255), 2: (2550, 63750), 3: (124950, 15618750)}
 TINY = GridMap.from_rows(["....", ".@..", "...."])  # 11 free cells, a loop around one obstacle
 
 
+@lru_cache(maxsize=None)
+def paper_position(n: int):
+    """The position model of Table 2's first n robots on the paper map, with its controller."""
+    return composed_controller(PAPER.grid, [(r.target, None) for r in PAPER.robots[:n]], "position")
+
+
 @pytest.mark.parametrize("n", [1, 2, 3])
 def test_position_model_counts_are_fig10_on_the_paper_map(n: int) -> None:
-    comp = compose(PAPER.grid, n, "position")
+    comp = paper_position(n)
     row = fig10_rows(PAPER.grid, n)[-1]
     assert (comp.states, comp.examined) == FIG10[n]
     assert (comp.states, comp.examined) == (row["paper_states"], row["paper_transitions"])
@@ -105,7 +112,8 @@ def test_closed_loop_is_collision_free_and_arrives(model, grid, robots, p_stay) 
     if grid is None:  # Table 2 on the paper map
         grid = PAPER.grid
         robots = [(r.start, r.heading, r.target) for r in PAPER.robots[:3]]
-    comp = composed_controller(grid, [(t, None) for _, _, t in robots], model)
+    comp = (paper_position(len(robots)) if grid is PAPER.grid
+            else composed_controller(grid, [(t, None) for _, _, t in robots], model))
     start = tuple(comp.model.local(s, h) for s, h, _ in robots)
     for seed in range(5):
         ro = rollout(comp, start, random.Random(seed), p_stay)
