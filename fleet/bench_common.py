@@ -1,7 +1,7 @@
 """Helpers shared by ``fleet bench synthesis`` and ``fleet bench fleet``: benchmark maps, peak memory.
 
-The MAPF benchmark maps are not part of the package: they live in ``../shared/maps/`` relative to
-the project root (the repository checkout), or wherever ``--maps-dir`` points.
+The MAPF benchmark maps ship with the package, in ``fleet/mapf/`` (:data:`DEFAULT_MAPS_DIR`, see its
+README.md for their origin); ``--maps-dir`` points the benchmarks at another directory of them.
 """
 from __future__ import annotations
 
@@ -10,17 +10,17 @@ import resource
 from pathlib import Path
 
 from fleet.errors import UserError
+from fleet.scenario import MAPS_DIR
 
-PROJECT_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_MAPS_DIR = PROJECT_ROOT.parent / "shared" / "maps"
+DEFAULT_MAPS_DIR = MAPS_DIR  # fleet/mapf/, package data (pyproject.toml)
 
 
 def maps_dir(path: str | None = None) -> Path:
     """The benchmark maps directory; UserError naming ``--maps-dir`` when it does not exist."""
     d = Path(path) if path else DEFAULT_MAPS_DIR
     if not d.is_dir():
-        raise UserError("--maps-dir", f"{d} is not a directory; the MAPF benchmark maps are expected in "
-                        f"../shared/maps relative to the project root ({PROJECT_ROOT})")
+        raise UserError("--maps-dir", f"{d} is not a directory of MAPF benchmark maps "
+                        f"(default: the maps shipped in the package, {DEFAULT_MAPS_DIR})")
     return d
 
 

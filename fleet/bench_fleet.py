@@ -70,7 +70,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stall-ticks", type=int, default=300,
                    help="stop a run when no robot changed cell for this many ticks (0: never)")
     p.add_argument("--workers", type=int, default=2, help="parallel processes (1: in this process)")
-    p.add_argument("--maps-dir", default=None, help="directory of the MAPF benchmark maps (default ../shared/maps)")
+    p.add_argument("--maps-dir", default=None,
+                   help="directory of the MAPF benchmark maps (default: the maps shipped in the package)")
     p.set_defaults(func=cmd_fleet)
 
 

@@ -57,7 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--worlds", default=",".join(WORLDS), help="kinematic,physics")
     p.add_argument("--repeat", type=int, default=3, help="runs per cell (the median is reported)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--maps-dir", help="the MAPF benchmark maps (default ../shared/maps)")
+    p.add_argument("--maps-dir",
+                   help="directory of the MAPF benchmark maps (default: the maps shipped in the package)")
     p.add_argument("--out", metavar="FILE.md", help="also write the Markdown table to FILE.md")
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
     p.set_defaults(func=cmd_bench_runtime)

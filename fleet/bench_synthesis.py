@@ -54,7 +54,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", choices=MODELS, default="headings",
                    help="composed model: headings (ours, Eq. 24-26) or position (the paper's counting)")
     p.add_argument("--large-map", default="empty-32-32", help="benchmark map used when N exceeds the paper map")
-    p.add_argument("--maps-dir", default=None, help="directory of the MAPF benchmark maps (default ../shared/maps)")
+    p.add_argument("--maps-dir", default=None,
+                   help="directory of the MAPF benchmark maps (default: the maps shipped in the package)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random starts and targets beyond Table 3")
     p.set_defaults(func=cmd_synthesis)
 

@@ -13,11 +13,16 @@ DEFAULT_SCENARIO = "paper-n4"
 def add_scenario_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("scenario")
     g.add_argument("--scenario", default=None, help=f"built-in name or TOML file (default {DEFAULT_SCENARIO})")
-    g.add_argument("--map", dest="map_file", help="a MAPF benchmark .map file")
-    g.add_argument("--scen", help="a MAPF .scen file for --map (else seeded random starts/targets)")
+    g.add_argument("--map", dest="map_file",
+                   help="a MAPF benchmark .map file, or a shipped map's name (e.g. random-32-32-20)")
+    g.add_argument("--scen", help="a MAPF .scen file for --map, or a shipped one's name "
+                                  "(else seeded random starts/targets)")
     g.add_argument("--robots", type=int, default=None, help="robots taken from --scen (default 8)")
     g.add_argument("--shield", choices=("alpha", "beta"), default="beta",
                    help="alpha: collision avoidance (Eq. 34); beta: + deadlock avoidance (Eq. 38)")
+    g.add_argument("--completeness", choices=("reach", "strict"), default="reach",
+                   help="reach: translate on bounded-staleness reach sets (default, docs/semantics.md 3a); "
+                        "strict: only with a packet from every robot for the previous tick (the paper's)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--max-ticks", type=int, default=None, help="tick budget (default scales with the map)")
     n = p.add_argument_group("packet loss (per directed link)")
@@ -87,3 +92,34 @@ def network_from_args(args: argparse.Namespace, sc: Scenario, deadline_s: float 
                 raise UserError("--link", f"{name} {rid} is not a robot of {sc.name} (robots {list(sc.roster)})")
         net.set_link(s, r, LinkSpec(drop, None, base.delay_s, base.jitter_s, base.duplicate))
     return net
+
+
+def parse_faults(texts: list[str], option: str, sc: Scenario) -> tuple:
+    """``ID@TICK`` values of ``--halt``/``--rejoin`` as :class:`fleet.sim.Fault` (exit 2 if bad)."""
+    from fleet.sim import Fault
+    out = []
+    for text in texts:
+        try:
+            rid, tick = (int(v) for v in text.split("@"))
+        except ValueError:
+            raise UserError(option, f"expected ID@TICK (e.g. 2@10), got {text!r}") from None
+        if rid not in sc.roster:
+            raise UserError(option, f"robot {rid} is not a robot of {sc.name} (robots {list(sc.roster)})")
+        if tick < 0:
+            raise UserError(option, f"tick must be >= 0, got {tick}")
+        out.append(Fault(rid, tick))
+    return tuple(out)
+
+
+def check_faults(halts: tuple, rejoins: tuple) -> None:
+    """Every rejoin follows a halt of the same robot, and a robot is halted at most once between."""
+    down: dict[int, int] = {}
+    for kind, f in sorted([(0, h) for h in halts] + [(1, r) for r in rejoins], key=lambda x: (x[1].tick, x[0])):
+        if kind == 0:
+            if f.robot in down:
+                raise UserError("--halt", f"robot {f.robot} is halted twice (ticks {down[f.robot]} and {f.tick})")
+            down[f.robot] = f.tick
+        elif f.robot not in down or down[f.robot] >= f.tick:
+            raise UserError("--rejoin", f"robot {f.robot} rejoins at tick {f.tick} without an earlier --halt")
+        else:
+            del down[f.robot]

@@ -35,8 +35,13 @@ class Decision:
     next_cell: tuple[int, int]       # announced for tick + 1
     blocked: tuple[tuple[int, int], ...]
     trajectory: tuple[tuple[int, int, int], ...]  # avoidance trajectory states (x, y, heading)
-    inbox: tuple[int, ...]           # senders whose packet for tick - 1 was accepted
+    inbox: tuple[int, ...]           # senders whose packet was accepted (strict: for tick - 1;
+                                     # reach: that updated the memory)
     rejected: int = 0                # packets rejected (late, duplicated, stale, malformed)
+    received: tuple[tuple[int, int], ...] = ()      # (sender, tick) of every packet received
+    rejections: tuple[tuple[int, str], ...] = ()    # (sender or -1, reason) of each rejection
+    stale: bool = False              # held only by stale reach sets (waiting for news)
+    full_knowledge: bool = True      # every other robot's packet of tick - 1 was held
 
 
 @dataclass(frozen=True)
@@ -57,8 +62,12 @@ class Poses:
 
 @dataclass(frozen=True)
 class Tick:
+    """The world starts ``tick``; it names the robots it halted and rejoined (docs/semantics.md 3b)."""
+
     tick: int
     sim_time: float = 0.0
+    halted: tuple[tuple[int, int], ...] = ()               # (robot, k_h)
+    rejoined: tuple[tuple[int, int, int, int], ...] = ()   # (robot, k_r, cell x, cell y)
 
 
 @dataclass(frozen=True)
@@ -72,10 +81,14 @@ class Event:
 
 @dataclass(frozen=True)
 class Delivery:
-    """The fate of every packet sent at ``tick``: rows (sender, receiver, copies, reason)."""
+    """The fate of every packet sent at ``tick``: rows (sender, receiver, copies, reason[, late]).
+
+    ``late`` (0 when absent) is how many ticks after tick + 1 the copies arrive: a late packet
+    kept under the ``reach`` rule arrives in the inbox of tick ``tick + 1 + late``.
+    """
 
     tick: int
-    links: tuple[tuple[int, int, int, str], ...]
+    links: tuple[tuple, ...]
 
 
 @dataclass(frozen=True)

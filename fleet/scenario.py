@@ -34,6 +34,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 BUILTIN_DIR = Path(__file__).parent / "scenarios"
+MAPS_DIR = Path(__file__).parent / "mapf"  # the MAPF benchmark maps shipped as package data
 KHEPERA_RADIUS = 0.0704
 KHEPERA_ERROR = 0.02
 
@@ -139,7 +140,7 @@ def _cell_field(r: dict, key: str, grid: GridMap, where: str) -> Cell:
             raise UserError(f"{where}.{key}_cell", "cell indices must be integers")
         return (int(x), int(y))
     if key not in r:
-        raise UserError(f"{where}.{key}", "missing (give metres as {key} or cells as {key}_cell)")
+        raise UserError(f"{where}.{key}", f"missing (give metres as {key} or cells as {key}_cell)")
     x, y = _num_pair(r[key], f"{where}.{key}")
     c = grid.cell_of(x, y)
     cx, cy = grid.centre(c)
@@ -246,17 +247,46 @@ def load_scenario(name_or_path: str) -> Scenario:
     return parse_scenario(text, str(p) if p.parent != BUILTIN_DIR else p.stem, p.parent)
 
 
+def shipped_mapf_files(suffix: str) -> list[str]:
+    """The names of the shipped MAPF files ending in ``suffix`` (``.map`` or ``.scen``)."""
+    return sorted(p.name for p in MAPS_DIR.glob(f"*{suffix}") if p.is_file())
+
+
+def resolve_mapf_file(value: str, option: str, suffix: str) -> Path:
+    """``value`` as a path when it exists, else the shipped file it names (``suffix`` optional).
+
+    ``fleet sim --map random-32-32-20`` and ``--map random-32-32-20.map`` both load
+    ``fleet/mapf/random-32-32-20.map``; a path that exists always wins over a shipped name.
+    Neither: :class:`UserError` naming ``option`` and the missing file.
+    """
+    p = Path(value)
+    if p.exists():
+        return p
+    if p.name == value and value not in ("", ".", ".."):  # a bare name, no directory part
+        shipped = MAPS_DIR / (value if value.endswith(suffix) else value + suffix)
+        if shipped.is_file():
+            return shipped
+    names = ", ".join(n[:-len(suffix)] for n in shipped_mapf_files(suffix))
+    raise UserError(option, f"{value}: no such file, nor a {suffix} file shipped with the package "
+                            f"(shipped: {names})")
+
+
 def from_mapf(map_path: str, scen_path: str | None, robots: int, seed: int = 0, g: float = 0.2) -> Scenario:
-    """A scenario from MAPF benchmark files; without a .scen, seeded random distinct starts/targets."""
-    grid = load_map_file(Path(map_path), g)
+    """A scenario from MAPF benchmark files; without a .scen, seeded random distinct starts/targets.
+
+    ``map_path`` and ``scen_path`` are paths or names of the shipped maps (:func:`resolve_mapf_file`).
+    """
+    map_file = resolve_mapf_file(map_path, "--map", ".map")
+    scen_file = resolve_mapf_file(scen_path, "--scen", ".scen") if scen_path else None
+    grid = load_map_file(map_file, g)
     if robots < 1:
         raise UserError("--robots", "must be at least 1")
-    if scen_path:
-        specs = load_scen_file(Path(scen_path), grid, robots)
+    if scen_file is not None:
+        specs = load_scen_file(scen_file, grid, robots)
     else:
         specs = random_robots(grid, robots, seed)
-    sc = Scenario(Path(map_path).stem, grid, specs, source=f"map={map_path} scen={scen_path}")
-    validate(sc, scen_path or map_path)
+    sc = Scenario(map_file.stem, grid, specs, source=f"map={map_file} scen={scen_file}")
+    validate(sc, str(scen_file or map_file))
     return sc
 
 

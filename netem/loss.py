@@ -9,6 +9,7 @@ relay, even when rates are changed mid-run.
 """
 from __future__ import annotations
 
+import math
 import random
 from dataclasses import dataclass, field, replace
 
@@ -57,11 +58,17 @@ class LinkSpec:
 
 @dataclass(frozen=True)
 class Delivery:
-    """The fate of one offered packet: ``copies`` delivered (0 = lost), after ``delay_s``."""
+    """The fate of one offered packet: ``copies`` delivered (0 = lost), after ``delay_s``.
+
+    ``late`` counts the ticks a packet delayed past the tick deadline misses: 0 when it makes the
+    next tick.  A late packet is lost (``copies == 0``, reason ``late``) unless the network keeps
+    late packets (``keep_late``, the ``reach`` rule), where it arrives ``late`` ticks after that.
+    """
 
     copies: int
     delay_s: float
     reason: str  # '' delivered, 'loss', 'late'
+    late: int = 0
 
 
 @dataclass
@@ -78,6 +85,7 @@ class LossNetwork:
     default: LinkSpec = field(default_factory=LinkSpec)
     overrides: dict[tuple[int, int], LinkSpec] = field(default_factory=dict)
     deadline_s: float | None = None
+    keep_late: bool = False                 # deliver late packets at a later tick (reach rule)
     _links: dict[tuple[int, int], _Link] = field(default_factory=dict, repr=False)
 
     def spec(self, sender: int, receiver: int) -> LinkSpec:
@@ -110,9 +118,11 @@ class LossNetwork:
         delay = spec.delay_s + spec.jitter_s * u_delay
         if lost:
             return Delivery(0, delay, "loss")
+        copies = 2 if u_dup < spec.duplicate else 1
         if self.deadline_s is not None and delay > self.deadline_s:
-            return Delivery(0, delay, "late")
-        return Delivery(2 if u_dup < spec.duplicate else 1, delay, "")
+            late = max(1, math.ceil(delay / self.deadline_s - 1e-12) - 1)
+            return Delivery(copies if self.keep_late else 0, delay, "late", late)
+        return Delivery(copies, delay, "")
 
     def describe(self) -> dict:
         return {"default": self.default.to_dict(),

@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="only channels matching these globs, e.g. 'world/*,robot/*/decision' (repeatable)")
     p.set_defaults(func=cmd_replay)
 
-    p = sub.add_parser("verify", help="check every DESIGN.md section 3 invariant from a recording alone")
+    p = sub.add_parser("verify", help="check every docs/semantics.md section 3 invariant from a recording alone")
     p.add_argument("file", metavar="FILE.mcap")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_verify)

@@ -1,4 +1,4 @@
-"""``fleet verify``: the safety invariants of DESIGN.md section 3, checked from a recording alone.
+"""``fleet verify``: the safety invariants of docs/semantics.md section 3, checked from a recording alone.
 
 This is deliberately a second implementation, sharing nothing with ``fleet.monitor`` (the online
 monitor of the simulation and the world): it reads only recorded messages and the run metadata.
@@ -184,7 +184,7 @@ def verify(rec: Recording) -> Report:
 def format_report(rec: Recording, report: Report) -> str:
     lines = []
     if report.ok:
-        lines.append(f"{rec.path}: OK, every DESIGN.md section 3 invariant holds")
+        lines.append(f"{rec.path}: OK, every docs/semantics.md section 3 invariant holds")
     else:
         lines.append(f"{rec.path}: VIOLATED: {report.first}")
         if len(report.findings) > 1:

@@ -1,8 +1,14 @@
 """The five-step loop of Section IV as one pure function (DESIGN.md section 3).
 
-``step(cfg, state, inbox, sensed, rng)`` runs one tick k of one robot:
+``step(cfg, state, inbox, sensed, rng, news)`` runs one tick k of one robot:
 
-1. receive: ``inbox`` holds the packets the others sent at step 5 of tick k-1;
+1. receive: ``inbox`` holds the packets the others sent at step 5 of tick k-1.  Under the
+   ``strict`` completeness rule (the paper's) it is the assembled inbox, and a translation needs
+   a packet from every other robot.  Under ``reach`` (the default, docs/semantics.md section 3a)
+   it is whatever was delivered this tick, of any tick <= k-1, late ones included: the packets
+   update the robot's per-peer memory (:mod:`robot_agent.memory`), the world's ``news`` names
+   halted and rejoined robots (section 3b), and the barrier's ``P u P'`` is widened to the
+   reach sets ``R_j(k)``;
 2. choose the input: the controller's D(x^) (Eq. 28), or the avoidance trajectory, filtered by the
    shield (Eq. 19): a translation passes only with a complete inbox, into the cell announced at
    tick k-1 (commitment), and when it is in U^B (Eq. 14) for B^alpha (Eq. 32) or B^beta (Eq. 36);
@@ -20,7 +26,7 @@ clock, a socket or global randomness: the tick's ``rng`` is passed in (see :mod:
 from __future__ import annotations
 
 import random
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
@@ -29,7 +35,9 @@ from robot_agent.avoidance import avoidance_trajectory, trajectory_cells, trajec
 from robot_agent.barrier import Others, safe_inputs
 from robot_agent.controller import DijkstraController
 from robot_agent.grid import Cell, GridMap
-from robot_agent.packet import Packet
+from robot_agent.memory import (COMPLETENESS, NO_NEWS, REACH, STRICT, PlanKnowledge, ReachView,
+                                TickNews, reach_view, update_memory)
+from robot_agent.packet import Packet, assemble_inbox
 
 ALPHA = "alpha"
 BETA = "beta"
@@ -57,12 +65,20 @@ class RobotConfig:
     trigger_prob: float = 0.5  # random triggering of Algorithm 3 (Sec. IV-C)
     accept_prob: float = 0.1   # Algorithm 3's rand() % 10 == 0
     yield_hold: int = 30       # max ticks a yielding goal-parked robot waits aside
+    completeness: str = REACH  # 'reach' (docs/semantics.md 3a) or 'strict' (the paper's, section 3)
+    starts: tuple[tuple[int, Cell], ...] = ()  # every robot's start cell (the virtual packets)
 
     def __post_init__(self) -> None:
         if not self.r_d > 0 or self.e < 0:
             raise ValueError(f"robot radius must be > 0 and position error >= 0 (r_d={self.r_d}, e={self.e})")
         if self.shield not in (ALPHA, BETA):
             raise ValueError(f"shield must be {ALPHA!r} or {BETA!r}, got {self.shield!r}")
+        if self.completeness not in COMPLETENESS:
+            raise ValueError(f"completeness must be 'reach' or 'strict', got {self.completeness!r}")
+
+    @property
+    def start_cells(self) -> dict[int, Cell]:
+        return dict(self.starts)
 
     @property
     def controller(self) -> DijkstraController:
@@ -86,6 +102,7 @@ class RobotState:
     yielding: bool = False                   # a goal-parked robot stepping aside (DESIGN.md 4)
     aside_ticks: int = 0
     seq: int = 0
+    memory: tuple[tuple[int, Packet], ...] = ()  # reach: the newest packet of every other robot
 
     @property
     def state(self) -> State:
@@ -114,6 +131,14 @@ class StepResult:
     packet: Packet
     state: RobotState
     trajectory: tuple[State, ...] = field(default=())
+    inbox: Mapping[int, Packet] = field(default_factory=dict)   # the packets accepted this tick
+    rejected: tuple[tuple[int | None, str], ...] = ()         # (sender, reason) of the others
+    full_knowledge: bool = True       # every other robot's packet of tick k-1 was held
+
+    @property
+    def stale(self) -> bool:
+        """Held only by stale reach sets: waiting for news, not deadlocked."""
+        return self.reason == "stale"
 
 
 def knowledge(inbox: Mapping[int, Packet]) -> Others:
@@ -141,27 +166,59 @@ def _wanted(cfg: RobotConfig, st: RobotState, me: State, info: Others) -> Input:
     return cfg.controller.input(me)
 
 
-def _check(cfg: RobotConfig, st: RobotState, me: State, u: Input, info: Others,
-           complete: bool) -> str:
-    """Why translation ``u`` may not be applied this tick ('' when it may)."""
+@dataclass
+class _Know:
+    """What one tick knows of the others, under either completeness rule.
+
+    ``info`` (P, P', B, T) drives planning: the announcement, Algorithm 3, yields and Eq. 39's
+    discard.  ``view`` is the reach view (``None`` under ``strict``), which decides translations.
+    """
+
+    info: Others | PlanKnowledge
+    complete: bool                       # strict: a packet from every other robot for k-1
+    view: ReachView | None = None
+    waiting_from: Mapping[int, Packet] = field(default_factory=dict)
+
+    def informed(self, reason: str) -> bool:
+        """Whether a hold may count towards a possible deadlock (strict: complete inbox;
+        reach: not held only by stale reach sets)."""
+        return self.complete if self.view is None else reason != "stale"
+
+    def announceable(self, c: Cell) -> bool:
+        """Step 5 never announces another robot's (last known) cell or a blocked cell."""
+        cur = self.info.current if self.view is None else self.view.last_cells
+        return c not in cur and c not in self.info.blocked
+
+
+def _check(cfg: RobotConfig, st: RobotState, me: State, u: Input, know: _Know) -> str:
+    """Why translation ``u`` may not be applied this tick ('' when it may).
+
+    Strict: a complete inbox, commitment, and ``u`` in U^B (Eq. 14).  Reach (section 3a):
+    commitment, and the entered cell outside every reach set ``R_j(k)`` (and, for beta, outside
+    the blocked sets of fresh packets); the robot's own cell is not checked, as no reach set's
+    cell can be entered by staying.
+    """
     if not u.is_translation:
         return ""
-    if not complete:
+    if know.view is None and not know.complete:
         return "incomplete"
     target = intended(me, u)[0]
     if target != st.announced:
         return "commitment"
+    if know.view is not None:
+        return know.view.holds(target, cfg.shield == BETA) if cfg.grid.is_free(target) else "occupied"
+    info = know.info
     if u not in safe_inputs(cfg.grid, me, info, cfg.r_d, cfg.e, cfg.shield == BETA):
         return "blocked" if target in info.blocked else "occupied"
     return ""
 
 
-def _announce(cfg: RobotConfig, st: RobotState, info: Others) -> Cell:
-    """Step 5's next cell: where the robot goes next if nothing changes (DESIGN.md section 3)."""
-    u = _wanted(cfg, st, st.state, info)
+def _announce(cfg: RobotConfig, st: RobotState, know: _Know) -> Cell:
+    """Step 5's next cell: where the robot goes next if nothing changes (docs/semantics.md 3)."""
+    u = _wanted(cfg, st, st.state, know.info)
     if u.is_translation:
         t = intended(st.state, u)[0]
-        if cfg.grid.is_free(t) and t not in info.current and t not in info.blocked:
+        if cfg.grid.is_free(t) and know.announceable(t):
             return t
     return st.cell
 
@@ -179,17 +236,17 @@ def _plan_path(cfg: RobotConfig, st: RobotState) -> tuple[Cell, ...]:
 
 
 def _deadlock_suspect(cfg: RobotConfig, st: RobotState, me: State, wanted: Input, reason: str,
-                      inbox: Mapping[int, Packet], complete: bool) -> bool:
-    """A held translation with a complete inbox, or a goal-parked robot on a waiting robot's path."""
-    if not complete:
+                      know: _Know) -> bool:
+    """A held translation with informed knowledge, or a goal-parked robot on a waiting robot's path."""
+    if not know.informed(reason):
         return False
     if reason:
         return True
     return (wanted is Input.STAY and not st.trajectory and cfg.controller.at_goal(me)
-            and any(p.waiting and me[0] in p.path for p in inbox.values()))
+            and any(p.waiting and me[0] in p.path for p in know.waiting_from.values()))
 
 
-def _try_avoid(cfg: RobotConfig, st: RobotState, me: State, info: Others,
+def _try_avoid(cfg: RobotConfig, st: RobotState, me: State, info: Others | PlanKnowledge,
                rng: random.Random) -> tuple[State, ...]:
     """Random triggering, then Algorithm 3; () when not triggered or no trajectory was found."""
     if rng.random() >= cfg.trigger_prob:
@@ -200,7 +257,8 @@ def _try_avoid(cfg: RobotConfig, st: RobotState, me: State, info: Others,
     return traj
 
 
-def _resync_state(cfg: RobotConfig, state: RobotState, me: State, info: Others) -> tuple[RobotState, str]:
+def _resync_state(cfg: RobotConfig, state: RobotState, me: State, info: Others | PlanKnowledge
+                  ) -> tuple[RobotState, str]:
     """Step 1's bookkeeping: adopt the sensed state, release passed trajectory cells, Eq. 39's discard.
 
     A sensed state other than the predicted one means the motion did not happen and the packet of
@@ -221,21 +279,21 @@ def _resync_state(cfg: RobotConfig, state: RobotState, me: State, info: Others) 
     return st, event
 
 
-def _wait_streak(cfg: RobotConfig, st: RobotState, suspect: bool, complete: bool, event: str) -> int:
-    """Consecutive held ticks with a complete inbox (ticks with a dropout neither count nor reset)."""
+def _wait_streak(cfg: RobotConfig, st: RobotState, suspect: bool, informed: bool, event: str) -> int:
+    """Consecutive held ticks with informed knowledge (uninformed ticks neither count nor reset)."""
     if event == "discard":
         return cfg.patience - 1  # Sec. IV-C: another trajectory is generated at the next time step
     if suspect:
         return min(st.wait_streak + 1, cfg.patience)
-    return st.wait_streak if not complete else 0
+    return st.wait_streak if not informed else 0
 
 
-def _deadlock_avoidance(cfg: RobotConfig, st: RobotState, me: State, info: Others, wanted: Input,
-                        reason: str, rng: random.Random) -> tuple[RobotState, str, Input]:
-    """Shield beta on a possible deadlock (complete inbox, ``patience`` held ticks).
+def _deadlock_avoidance(cfg: RobotConfig, st: RobotState, me: State, info: Others | PlanKnowledge,
+                        wanted: Input, reason: str, rng: random.Random) -> tuple[RobotState, str, Input]:
+    """Shield beta on a possible deadlock (informed knowledge, ``patience`` held ticks).
 
     Stuck on its own trajectory: drop it and replan at the next tick.  Otherwise random
-    triggering and Algorithm 3; a goal-parked robot's trajectory is a yield (DESIGN.md 4).
+    triggering and Algorithm 3; a goal-parked robot's trajectory is a yield (docs/semantics.md 4).
     """
     if st.trajectory:
         return replace(st, trajectory=(), wait_streak=cfg.patience - 1), "replan", Input.STAY
@@ -247,7 +305,7 @@ def _deadlock_avoidance(cfg: RobotConfig, st: RobotState, me: State, info: Other
     return st, "yield" if parked else "avoidance", trajectory_input(traj)
 
 
-def _advance(cfg: RobotConfig, st: RobotState, me: State, applied: Input, info: Others) -> RobotState:
+def _advance(cfg: RobotConfig, st: RobotState, me: State, applied: Input, know: _Know) -> RobotState:
     """Step 4: the successor state if the motion succeeds, trajectory cells released once left."""
     nxt = intended(me, applied)
     traj = st.trajectory
@@ -256,30 +314,58 @@ def _advance(cfg: RobotConfig, st: RobotState, me: State, applied: Input, info: 
     if len(traj) == 1:
         traj = ()
     new = replace(st, tick=st.tick + 1, cell=nxt[0], heading=nxt[1], trajectory=traj, seq=st.seq + 1)
-    return replace(new, announced=_announce(cfg, new, info))
+    return replace(new, announced=_announce(cfg, new, know))
 
 
-def step(cfg: RobotConfig, state: RobotState, inbox: Mapping[int, Packet], sensed: State,
-         rng: random.Random) -> StepResult:
+Received = Mapping[int, Packet] | Iterable[Packet | bytes]
+
+
+def receive(cfg: RobotConfig, state: RobotState, received: Received, news: TickNews = NO_NEWS
+            ) -> tuple[RobotState, _Know, dict[int, Packet], tuple[tuple[int | None, str], ...]]:
+    """Step 1: (state with the updated memory, the tick's knowledge, accepted packets, rejections).
+
+    Strict: a mapping is an inbox assembled already; anything else is assembled by
+    :func:`robot_agent.packet.assemble_inbox`.  Reach: every packet updates the memory.
+    """
+    if cfg.completeness == STRICT:
+        if isinstance(received, Mapping):
+            inbox, rejected = dict(received), ()
+        else:
+            ib = assemble_inbox(cfg.robot_id, state.tick, cfg.roster, received)
+            inbox, rejected = ib.packets, ib.rejected
+        info = knowledge({j: p for j, p in inbox.items() if j in cfg.others})
+        return state, _Know(info, cfg.others <= inbox.keys(), None, inbox), inbox, rejected
+    items = received.values() if isinstance(received, Mapping) else received
+    starts = cfg.start_cells
+    memory, accepted, rejected = update_memory(cfg.others, starts, state.tick, state.memory, items, news)
+    view = reach_view(cfg.grid, cfg.others, state.tick, memory, starts, news)
+    know = _Know(PlanKnowledge(view), view.full, view, view.fresh_packets)
+    return replace(state, memory=memory), know, accepted, rejected
+
+
+def step(cfg: RobotConfig, state: RobotState, inbox: Received, sensed: State,
+         rng: random.Random, news: TickNews = NO_NEWS) -> StepResult:
     """One tick of the five-step loop; see the module docstring."""
     me = sensed
-    complete = cfg.others <= inbox.keys()
-    info = knowledge({j: p for j, p in inbox.items() if j in cfg.others})
+    state, know, accepted, rejected = receive(cfg, state, inbox, news)
+    info = know.info
     st, event = _resync_state(cfg, state, me, info)
     wanted = Input.STAY if event == "discard" else _wanted(cfg, st, me, info)
-    reason = _check(cfg, st, me, wanted, info, complete)
-    suspect = _deadlock_suspect(cfg, st, me, wanted, reason, inbox, complete)
-    st = replace(st, wait_streak=_wait_streak(cfg, st, suspect, complete, event))
-    if cfg.shield == BETA and complete and not event and st.wait_streak >= cfg.patience:
+    reason = _check(cfg, st, me, wanted, know)
+    suspect = _deadlock_suspect(cfg, st, me, wanted, reason, know)
+    informed = know.informed(reason)
+    st = replace(st, wait_streak=_wait_streak(cfg, st, suspect, informed, event))
+    if cfg.shield == BETA and informed and not event and st.wait_streak >= cfg.patience:
         st, event, wanted = _deadlock_avoidance(cfg, st, me, info, wanted, reason, rng)
-        reason = _check(cfg, st, me, wanted, info, complete)
+        reason = _check(cfg, st, me, wanted, know)
     applied = Input.STAY if reason else wanted
-    new = _advance(cfg, st, me, applied, info)
+    new = _advance(cfg, st, me, applied, know)
     waiting = (bool(reason) and wanted.is_translation) or (bool(new.trajectory) and not new.yielding)
     packet = Packet(sender=cfg.robot_id, tick=state.tick, seq=new.seq, cell=new.cell,
                     heading=new.heading, next_cell=new.announced, blocked=tuple(sorted(new.blocked)),
                     path=_plan_path(cfg, new), waiting=waiting, arrived=cfg.controller.at_goal(new.state))
     u_ctl = cfg.controller.input(me)
     return StepResult(controller_input=u_ctl, applied=applied, overridden=applied != u_ctl,
-                      dropout=not complete, reason=reason, event=event, packet=packet, state=new,
-                      trajectory=st.trajectory)
+                      dropout=not know.complete, reason=reason, event=event, packet=packet, state=new,
+                      trajectory=st.trajectory, inbox=accepted, rejected=rejected,
+                      full_knowledge=know.complete)

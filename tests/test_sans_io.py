@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-CORE = ["grid", "abstraction", "controller", "barrier", "avoidance", "packet", "step", "rng"]
+CORE = ["grid", "abstraction", "controller", "barrier", "avoidance", "packet", "step", "rng", "reach", "memory", "statebits"]
 FORBIDDEN_MODULES = {"zenoh", "pybullet", "pybullet_data", "mcap", "time", "socket", "threading",
                      "asyncio", "os", "subprocess", "signal", "datetime", "numpy.random", "secrets"}
 ROOT = Path(__file__).resolve().parents[1] / "robot_agent"

@@ -2,7 +2,7 @@
 
 A world is the clock of the fleet: each tick the world process hands it every robot's abstract
 input, the world executes the motion primitives and reports the sensed poses.  The report also
-carries what the safety argument needs checked physically (DESIGN.md section 3): the minimum
+carries what the safety argument needs checked physically (docs/semantics.md section 3): the minimum
 robot-robot centre distance seen *during* the tick (>= 2 r_d, Eq. 31), contacts, and whether each
 end pose is in the relation R of Eq. 27 with the commanded abstract state.
 

@@ -9,7 +9,7 @@ then runs ticks:
   in before the command deadline, half a tick; a robot that misses it stays put);
 * execute the commands in the world (:func:`world_sim.model.make_world`) and publish the end
   poses at once as ``Poses(k+1)``, so the robots can confirm their motion and announce;
-* check the tick with :func:`fleet.monitor.check_tick` (DESIGN.md section 3 invariants) and the
+* check the tick with :func:`fleet.monitor.check_tick` (docs/semantics.md section 3 invariants) and the
   physical checks of the world (centre distance >= 2 r_d, contacts, relation R); every violation
   is an ``Event``;
 * lock-step: wait for the relay's ``Delivery(k)`` before tick k+1 starts, so a run is

@@ -189,11 +189,12 @@ def check_tick(sc: Scenario, k: int, before: dict, after: dict, delivered: dict,
 
 def run_checked_sim(sc: Scenario, shield: str, net: LossNetwork, seed: int, ticks: int,
                     blocked_free: bool = False, **params) -> tuple[FleetSim, Tally]:
+    params.setdefault("completeness", "strict")  # the checker below is the strict contract's
     sim = FleetSim(sc, shield, net, seed, **params)
     t, sent_prev = Tally(), {}
     for k in range(ticks):
         before = {i: s.state for i, s in sim.states.items()}
-        delivered = {i: list(v) for i, v in sim.pending.items()}
+        delivered = {i: list(sim.pending.get(k, {}).get(i, ())) for i in sc.roster}
         results = sim.step_all()
         after = {i: s.state for i, s in sim.states.items()}
         sent_now = {i: r.packet for i, r in results.items()}
@@ -208,6 +209,7 @@ def run_with_motion_failures(sc: Scenario, shield: str, net: LossNetwork, seed: 
                              fail_prob: float, strict_commitment: bool, blocked_free: bool = False,
                              **params) -> tuple[Tally, int]:
     """Own lock-step loop: a commanded motion fails with ``fail_prob`` and that packet is withheld."""
+    params.setdefault("completeness", "strict")
     cfgs = robot_configs(sc, shield, **params)
     states = {r.robot_id: RobotState.initial(r.start, r.heading) for r in sc.robots}
     actual = {r.robot_id: (r.start, r.heading) for r in sc.robots}
@@ -355,9 +357,9 @@ def test_motion_failures_never_lead_to_a_translation_without_a_sent_announcement
 def test_the_online_monitor_catches_a_robot_that_misreports_its_inbox(monkeypatch) -> None:
     real = fleet.sim.step
 
-    def overconfident(cfg, state, inbox, sensed, rng):
+    def overconfident(cfg, state, inbox, sensed, rng, *news):
         """Drives into its announced cell when only the inbox was incomplete, and hides the dropout."""
-        r = real(cfg, state, inbox, sensed, rng)
+        r = real(cfg, state, inbox, sensed, rng, *news)
         u = r.controller_input
         if r.reason == "incomplete" and u.is_translation and intended(sensed, u)[0] == state.announced:
             nxt = intended(sensed, u)

@@ -9,8 +9,7 @@ from pathlib import Path
 import pytest
 
 from fleet.cli import main
-
-MAPS = Path(__file__).resolve().parents[2].parent / "shared" / "maps"
+from fleet.scenario import MAPS_DIR as MAPS
 
 
 def fleet(*args: str) -> subprocess.CompletedProcess:
@@ -61,7 +60,6 @@ def test_bad_scenario_file_subprocess_no_traceback(tmp_path: Path) -> None:
     assert r.returncode == 2 and "Traceback" not in r.stderr
 
 
-@pytest.mark.skipif(not MAPS.exists(), reason="shared maps not present")
 def test_sim_from_mapf_files(capsys) -> None:
     code = main(["sim", "--map", str(MAPS / "random-32-32-20.map"), "--scen",
                  str(MAPS / "random-32-32-20-random-1.scen"), "--robots", "6", "--json"])

@@ -36,8 +36,8 @@ def test_each_violation_kind() -> None:
 def test_a_shield_that_lets_everything_through_is_caught_and_exits_3(monkeypatch, capsys) -> None:
     real_step = fleet.sim.step
 
-    def reckless(cfg, state, inbox, sensed, rng):
-        res = real_step(cfg, state, inbox, sensed, rng)
+    def reckless(cfg, state, inbox, sensed, rng, *news):
+        res = real_step(cfg, state, inbox, sensed, rng, *news)
         u = res.controller_input
         if u.is_translation and cfg.grid.is_free(intended(sensed, u)[0]):
             nxt = intended(sensed, u)

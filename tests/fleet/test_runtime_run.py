@@ -10,6 +10,7 @@ import argparse
 import pytest
 
 from fleet.options import add_scenario_args, network_from_args, scenario_from_args
+from fleet.scenario import MAPS_DIR as MAPS
 from fleet.scenario import load_scenario
 from fleet.sim import FleetSim, default_max_ticks
 from fleet.testing import alive_pids, new_prefix, processes_mentioning, run_fleet
@@ -98,10 +99,6 @@ def test_no_arguments_means_fleet_run_of_the_default_scenario(monkeypatch) -> No
     assert seen[0].world == "physics" and not seen[0].realtime
 
 
-MAPS = __import__("pathlib").Path(__file__).resolve().parents[2].parent / "shared" / "maps"
-
-
-@pytest.mark.skipif(not MAPS.exists(), reason="shared maps not present")
 def test_32_robot_processes_on_random_32_32_20_complete_safely() -> None:
     """Issue 5: the multi-process runtime at scale, same cells as fleet sim (kinematic, lock-step)."""
     args = ("--map", str(MAPS / "random-32-32-20.map"), "--scen", str(MAPS / "random-32-32-20-random-1.scen"),

@@ -5,10 +5,10 @@ from pathlib import Path
 
 import pytest
 
+from fleet.cli import main
 from fleet.errors import UserError
+from fleet.scenario import MAPS_DIR as MAPS
 from fleet.scenario import builtin_names, from_mapf, load_scenario, parse_scenario
-
-MAPS = Path(__file__).resolve().parents[2].parent / "shared" / "maps"
 BASE = '''
 name = "t"
 map = """
@@ -52,6 +52,16 @@ def test_bad_robot_fields_are_named(spec: str, where: str, what: str) -> None:
     assert where in str(e.value) and what in str(e.value)
 
 
+@pytest.mark.parametrize("key", ["start", "target"])
+def test_missing_position_message_names_the_key(key: str) -> None:
+    other = "target_cell = [4, 0]" if key == "start" else "start_cell = [0, 0]"
+    with pytest.raises(UserError) as e:
+        parse_scenario(robots(other))
+    msg = str(e.value)
+    assert f"robots[0].{key}:" in msg and f"give metres as {key} or cells as {key}_cell" in msg
+    assert "{key}" not in msg
+
+
 def test_shared_start_and_target_are_rejected() -> None:
     with pytest.raises(UserError, match=r"robots\[1\]\.start.*robots\[0\]"):
         parse_scenario(robots("start_cell = [0, 0]\ntarget_cell = [4, 0]", "start_cell = [0, 0]\ntarget_cell = [4, 2]"))
@@ -87,7 +97,6 @@ def test_unknown_scenario_names_the_option() -> None:
         load_scenario("no-such-scenario")
 
 
-@pytest.mark.skipif(not MAPS.exists(), reason="shared maps not present")
 def test_mapf_map_and_scen_import() -> None:
     sc = from_mapf(str(MAPS / "random-32-32-20.map"), str(MAPS / "random-32-32-20-random-1.scen"), 4)
     assert (sc.grid.width, sc.grid.height) == (32, 32)
@@ -97,3 +106,48 @@ def test_mapf_map_and_scen_import() -> None:
         from_mapf(str(MAPS / "8x8.map"), None, 65)
     with pytest.raises(UserError, match="no such|cannot read"):
         from_mapf(str(MAPS / "missing.map"), None, 2)
+
+
+def test_shipped_maps_are_package_data() -> None:
+    names = {p.name for p in MAPS.iterdir()}
+    assert {"8x8.map", "arena.map", "corners.map", "empty-32-32.map", "loop-chain.map", "random-32-32-20.map",
+            "random-32-32-20-random-1.scen", "string.map", "tunnel.map", "README.md"} <= names
+    assert "Moving AI" in (MAPS / "README.md").read_text()
+
+
+@pytest.mark.parametrize("map_name, scen_name", [
+    ("random-32-32-20.map", "random-32-32-20-random-1.scen"),
+    ("random-32-32-20", "random-32-32-20-random-1"),
+])
+def test_map_and_scen_names_resolve_to_the_shipped_files(map_name: str, scen_name: str, tmp_path: Path,
+                                                         monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)  # no such files here: only the shipped ones can match
+    sc = from_mapf(map_name, scen_name, 4)
+    ref = from_mapf(str(MAPS / "random-32-32-20.map"), str(MAPS / "random-32-32-20-random-1.scen"), 4)
+    assert sc.name == "random-32-32-20" and sc.grid == ref.grid and sc.robots == ref.robots
+    assert str(MAPS / "random-32-32-20.map") in sc.source and str(MAPS / "random-32-32-20-random-1.scen") in sc.source
+
+
+def test_an_existing_path_wins_over_a_shipped_name(tmp_path: Path, monkeypatch) -> None:
+    (tmp_path / "8x8.map").write_text("height 1\nwidth 3\nmap\n...\n")
+    monkeypatch.chdir(tmp_path)
+    assert (from_mapf("8x8.map", None, 1).grid.width, from_mapf("8x8", None, 1).grid.width) == (3, 8)
+
+
+@pytest.mark.parametrize("args, option, missing", [
+    (["--map", "no-such-map"], "--map", "no-such-map"),
+    (["--map", "no-such-map.map"], "--map", "no-such-map.map"),
+    (["--map", "sub/random-32-32-20.map"], "--map", "sub/random-32-32-20.map"),  # a path is not a name
+    (["--map", "random-32-32-20-random-1.scen"], "--map", "random-32-32-20-random-1.scen"),  # not a map
+    (["--map", "random-32-32-20", "--scen", "no-such.scen"], "--scen", "no-such.scen"),
+])
+def test_neither_path_nor_shipped_name_exits_2_naming_option_and_file(args: list[str], option: str, missing: str,
+                                                                      tmp_path: Path, monkeypatch, capsys) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert main(["sim", *args, "--robots", "2"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert err.startswith(f"fleet: error: {option}: {missing}: no such file")
+    with pytest.raises(UserError) as e:
+        from_mapf(args[1], args[3] if len(args) > 3 else None, 2)
+    assert e.value.where == option and missing in e.value.message

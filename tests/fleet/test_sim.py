@@ -15,8 +15,13 @@ from robot_agent.grid import GridMap
 from strategies import grids
 
 
-def run(sc: Scenario, shield: str, drop: float, seed: int, max_ticks: int = 1000, sink=None):
-    return FleetSim(sc, shield, LossNetwork(seed, LinkSpec(drop=drop)), seed, sink=sink).run(max_ticks)
+RULES = ["reach", "strict"]
+
+
+def run(sc: Scenario, shield: str, drop: float, seed: int, max_ticks: int = 1000, sink=None,
+        completeness: str = "reach"):
+    return FleetSim(sc, shield, LossNetwork(seed, LinkSpec(drop=drop)), seed, sink=sink,
+                    completeness=completeness).run(max_ticks)
 
 
 @st.composite
@@ -35,27 +40,32 @@ def fleets(draw) -> Scenario:
     return sc
 
 
+@pytest.mark.parametrize("completeness", RULES)
 @pytest.mark.parametrize("shield", ["alpha", "beta"])
 @settings(max_examples=60, deadline=None)
 @given(sc=fleets(), drop=st.sampled_from([0.0, 0.1, 0.3, 0.5, 0.9]), seed=st.integers(0, 10**6))
-def test_no_invariant_is_ever_violated(shield: str, sc: Scenario, drop: float, seed: int) -> None:
-    res = run(sc, shield, drop, seed, max_ticks=150)
+def test_no_invariant_is_ever_violated(completeness: str, shield: str, sc: Scenario, drop: float,
+                                       seed: int) -> None:
+    res = run(sc, shield, drop, seed, max_ticks=150, completeness=completeness)
     assert res.violations == []
 
 
+@pytest.mark.parametrize("completeness", RULES)
 @given(sc=fleets(), seed=st.integers(0, 10**6))
 @settings(max_examples=30, deadline=None)
-def test_ge_duplication_and_per_link_cuts_keep_the_invariants(sc: Scenario, seed: int) -> None:
+def test_ge_duplication_and_per_link_cuts_keep_the_invariants(completeness: str, sc: Scenario,
+                                                              seed: int) -> None:
     net = LossNetwork(seed, LinkSpec(ge=(0.1, 0.3, 0.8, 0.05), duplicate=0.2))
     if len(sc.robots) >= 2:
         net.set_link(2, 1, LinkSpec(drop=1.0))
-    res = FleetSim(sc, "beta", net, seed).run(150)
+    res = FleetSim(sc, "beta", net, seed, completeness=completeness).run(150)
     assert res.violations == []
 
 
-def test_paper_n3_alpha_ends_in_the_section_vb_head_on_deadlock() -> None:
+@pytest.mark.parametrize("completeness", RULES)
+def test_paper_n3_alpha_ends_in_the_section_vb_head_on_deadlock(completeness: str) -> None:
     sc = load_scenario("paper-n3")
-    sim = FleetSim(sc, "alpha", LossNetwork(0), 0)
+    sim = FleetSim(sc, "alpha", LossNetwork(0), 0, completeness=completeness)
     res = sim.run(1000)
     assert res.violations == [] and res.deadlock and res.cycle and not res.all_arrived
     assert res.arrived == [True, False, False]
@@ -67,19 +77,21 @@ def test_paper_n3_alpha_ends_in_the_section_vb_head_on_deadlock() -> None:
     assert res.exit_status == 1
 
 
+@pytest.mark.parametrize("completeness", RULES)
 @pytest.mark.parametrize("drop", [0.1, 0.3])
-def test_paper_n3_alpha_deadlocks_under_packet_loss_too(drop: float) -> None:
-    res = run(load_scenario("paper-n3"), "alpha", drop, 1, max_ticks=400)
+def test_paper_n3_alpha_deadlocks_under_packet_loss_too(drop: float, completeness: str) -> None:
+    res = run(load_scenario("paper-n3"), "alpha", drop, 1, max_ticks=400, completeness=completeness)
     assert res.violations == [] and not res.all_arrived and res.deadlock
 
 
+@pytest.mark.parametrize("completeness", RULES)
 @pytest.mark.parametrize("name", ["paper-n3", "paper-n4"])
 @pytest.mark.parametrize("drop", [0.0, 0.1, 0.3])
-def test_shield_beta_every_robot_arrives_for_50_seeds(name: str, drop: float) -> None:
+def test_shield_beta_every_robot_arrives_for_50_seeds(name: str, drop: float, completeness: str) -> None:
     sc = load_scenario(name)
     failures = []
     for seed in range(50):
-        res = run(sc, "beta", drop, seed)
+        res = run(sc, "beta", drop, seed, completeness=completeness)
         if res.violations or not res.all_arrived:
             failures.append((seed, res.summary()))
     assert failures == []
@@ -116,10 +128,34 @@ def test_summary_fields_and_counts() -> None:
     assert s["sum_of_costs"] >= s["makespan"]
 
 
-def test_per_link_cut_stops_the_receiver_translating() -> None:
+def test_per_link_cut_stops_the_receiver_translating_under_strict() -> None:
+    sc = load_scenario("paper-n3")
+    net = LossNetwork(0)
+    net.set_link(2, 1, LinkSpec(drop=1.0))
+    sim = FleetSim(sc, "beta", net, 0, completeness="strict")
+    res = sim.run(200)
+    assert res.paths[1] == [sc.robots[0].start] and res.violations == []
+    assert sim.last_reason[1] == "incomplete"  # robot 1 waits for news that never comes
+
+
+def test_per_link_cut_under_reach_lets_the_receiver_move_outside_the_reach_set() -> None:
+    """Under reach, robot 1 never hears robot 2, so R_2 grows by one cell a tick from MR2's start
+    (the virtual packet): robot 1 moves only while its next cell is farther than the age."""
+    from robot_agent.reach import reach_table
     sc = load_scenario("paper-n3")
     net = LossNetwork(0)
     net.set_link(2, 1, LinkSpec(drop=1.0))
     sim = FleetSim(sc, "beta", net, 0)
-    res = sim.run(200)
-    assert res.paths[1] == [sc.robots[0].start] and res.violations == []
+    start2 = sc.robots[1].start
+    dist = reach_table(sc.grid).distance
+    moves = []
+    for _ in range(60):
+        before = sim.sensed[1][0]
+        k = sim.tick
+        sim.step_all()
+        after = sim.sensed[1][0]
+        if after != before:
+            moves.append((k, after))
+    # R_2(k) = Ball(start_2, a) with a = (k - 1) - (-1) = k: every entered cell lies outside it
+    assert moves and sim.result.violations == []
+    assert all(dist(start2, c) > k for k, c in moves), moves

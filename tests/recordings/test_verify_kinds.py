@@ -1,4 +1,4 @@
-"""``fleet verify`` detects each DESIGN.md section 3 invariant on a hand-made tiny recording.
+"""``fleet verify`` detects each docs/semantics.md section 3 invariant on a hand-made tiny recording.
 
 Convention (docs/recording.md): a finding about a move is reported at the tick *during* which the
 move happened (from the start of tick k to the start of tick k+1); pose findings at the tick of the

@@ -1,4 +1,4 @@
-"""Adversarial checks of the pure core against DESIGN.md sections 2-4 and the paper (Eq. 14, 19, 34-39,
+"""Adversarial checks of the pure core against docs/semantics.md sections 2-4 and the paper (Eq. 14, 19, 34-39,
 Algorithms 2-3), written by a reviewer who did not trust the implementation.
 
 The property tests feed :func:`robot_agent.step.step` arbitrary (even inconsistent) knowledge of the
@@ -119,7 +119,7 @@ def ticks(draw):
     state = RobotState(tick=tick, cell=me_cell, heading=heading, announced=announced, trajectory=traj,
                        wait_streak=draw(st.integers(0, 3)), yielding=draw(st.booleans()),
                        aside_ticks=draw(st.integers(0, 40)), seq=tick)
-    cfg = RobotConfig(1, roster, grid, target, target_heading, shield, patience=draw(st.integers(1, 3)),
+    cfg = RobotConfig(1, roster, grid, target, target_heading, shield, completeness="strict", patience=draw(st.integers(1, 3)),
                       trigger_prob=draw(st.sampled_from([0.0, 0.5, 1.0])))
     rng = draw(st.sampled_from(["always", "never", "seeded"]))
     rng = Always() if rng == "always" else Never() if rng == "never" else random.Random(draw(st.integers(0, 99)))
@@ -183,7 +183,7 @@ def test_step_keeps_the_per_tick_contract_whatever_it_is_told(t) -> None:
 
 
 def test_n1_never_translates_at_tick_0_and_then_drives_to_its_goal() -> None:
-    cfg = RobotConfig(1, (1,), CORRIDOR, (4, 0))
+    cfg = RobotConfig(1, (1,), CORRIDOR, (4, 0), completeness="strict")
     st = RobotState.initial((0, 0), 0)
     r = step(cfg, st, {}, st.state, Never())
     assert not r.dropout  # nobody else: the inbox is complete...
@@ -205,14 +205,14 @@ def test_stale_duplicated_and_foreign_packets_never_complete_an_inbox() -> None:
                      [good, pkt(2, 4, (4, 0))], [pkt(1, 4, (3, 0))], [pkt(9, 4, (3, 0))], [b"\x00garbage"]):
         inbox = assemble_inbox(1, 5, (1, 2), received).packets
         assert 2 not in inbox
-        cfg = RobotConfig(1, (1, 2), CORRIDOR, (4, 0))
+        cfg = RobotConfig(1, (1, 2), CORRIDOR, (4, 0), completeness="strict")
         st = RobotState(tick=5, cell=(0, 0), heading=0, announced=(1, 0))
         r = step(cfg, st, inbox, st.state, Always())
         assert r.applied is Input.STAY and r.reason == "incomplete"
 
 
 def test_a_packet_from_myself_in_the_inbox_mapping_does_not_count() -> None:
-    cfg = RobotConfig(1, (1, 2), CORRIDOR, (4, 0))
+    cfg = RobotConfig(1, (1, 2), CORRIDOR, (4, 0), completeness="strict")
     st = RobotState(tick=5, cell=(0, 0), heading=0, announced=(1, 0))
     r = step(cfg, st, {1: pkt(1, 4, (0, 0))}, st.state, Always())
     assert r.dropout and r.applied is Input.STAY
@@ -263,7 +263,7 @@ def test_algorithm3_output_is_a_shortest_safe_path_to_a_valid_temporal_destinati
 
 def test_discard_holds_with_eps_even_when_the_controller_would_rotate() -> None:
     """Eq. 39, second case: while B^i meets B the only input is u_eps (no rotation either)."""
-    cfg = RobotConfig(1, (1, 2), ROOM, (0, 2))  # D from ((1, 0), 0) starts with a rotation
+    cfg = RobotConfig(1, (1, 2), ROOM, (0, 2), completeness="strict")  # D from ((1, 0), 0) starts with a rotation
     traj = (((1, 0), 0), ((2, 0), 0), ((3, 0), 0))
     st = RobotState(tick=7, cell=(1, 0), heading=0, announced=(2, 0), trajectory=traj)
     assert cfg.controller.input(st.state) in (Input.LEFT, Input.RIGHT, Input.BACK)
@@ -272,7 +272,7 @@ def test_discard_holds_with_eps_even_when_the_controller_would_rotate() -> None:
 
 
 def test_blocked_cells_are_released_once_left_and_all_released_at_the_destination() -> None:
-    cfg = RobotConfig(1, (1, 2), ROOM, (0, 0))
+    cfg = RobotConfig(1, (1, 2), ROOM, (0, 0), completeness="strict")
     traj = (((0, 2), 0), ((1, 2), 0), ((2, 2), 0), ((2, 2), 3), ((2, 1), 3))
     st = RobotState(tick=3, cell=(0, 2), heading=0, announced=(1, 2), trajectory=traj)
     seen = []
@@ -290,7 +290,7 @@ def test_blocked_cells_are_released_once_left_and_all_released_at_the_destinatio
 
 def test_failed_motion_drops_the_trajectory_and_its_blocked_cells() -> None:
     """The runtime withholds the packet when the world did not carry out the motion; step() resyncs."""
-    cfg = RobotConfig(1, (1, 2), ROOM, (0, 0))
+    cfg = RobotConfig(1, (1, 2), ROOM, (0, 0), completeness="strict")
     traj = (((0, 2), 0), ((1, 2), 0), ((2, 2), 0))
     st = RobotState(tick=3, cell=(0, 2), heading=0, announced=(1, 2), trajectory=traj)
     r = step(cfg, st, {2: pkt(2, 2, (5, 0))}, st.state, Never())
@@ -301,7 +301,7 @@ def test_failed_motion_drops_the_trajectory_and_its_blocked_cells() -> None:
 
 
 def test_failed_motion_does_not_allow_a_translation_on_the_withheld_announcement() -> None:
-    cfg = RobotConfig(1, (1, 2), CORRIDOR, (1, 0))
+    cfg = RobotConfig(1, (1, 2), CORRIDOR, (1, 0), completeness="strict")
     st = RobotState(tick=3, cell=(0, 0), heading=0, announced=(1, 0))
     r = step(cfg, st, {2: pkt(2, 2, (4, 0))}, st.state, Never())
     assert r.applied is Input.FWD and r.state.cell == (1, 0)
@@ -314,7 +314,7 @@ def test_failed_motion_does_not_allow_a_translation_on_the_withheld_announcement
 
 def test_algorithm3_never_runs_with_an_incomplete_inbox() -> None:
     # robot 1 at (1, 0) is held by robot 2 at (2, 0); robot 3 sits at (0, 0), its packet was lost
-    cfg = RobotConfig(1, (1, 2, 3), CORRIDOR, (4, 0), patience=2)
+    cfg = RobotConfig(1, (1, 2, 3), CORRIDOR, (4, 0), completeness="strict", patience=2)
     st = RobotState(tick=9, cell=(1, 0), heading=0, announced=(1, 0), wait_streak=2)
     inbox = {2: pkt(2, 8, (2, 0), path=[(2, 0)])}
     r = step(cfg, st, inbox, st.state, Always())
@@ -323,7 +323,7 @@ def test_algorithm3_never_runs_with_an_incomplete_inbox() -> None:
 
 
 def test_a_discarded_trajectory_is_regenerated_at_the_next_time_step() -> None:
-    cfg = RobotConfig(1, (1, 2), ROOM, (5, 1), patience=3)
+    cfg = RobotConfig(1, (1, 2), ROOM, (5, 1), completeness="strict", patience=3)
     traj = (((1, 1), 0), ((1, 1), 1), ((1, 2), 1))
     st = RobotState(tick=7, cell=(1, 1), heading=0, announced=(1, 1), trajectory=traj)
     other = pkt(2, 6, (2, 1), nxt=(2, 1), blocked=[(2, 1), (1, 2)], path=[(2, 1), (1, 1), (0, 1)])
@@ -335,7 +335,7 @@ def test_a_discarded_trajectory_is_regenerated_at_the_next_time_step() -> None:
 
 
 def test_goal_parked_robot_holds_aside_while_its_goal_is_on_a_path_then_returns() -> None:
-    cfg = RobotConfig(1, (1, 2), ROOM, (2, 1), patience=1, yield_hold=5)
+    cfg = RobotConfig(1, (1, 2), ROOM, (2, 1), completeness="strict", patience=1, yield_hold=5)
     st = RobotState(tick=5, cell=(2, 1), heading=0, announced=(2, 1))
     waiting = pkt(2, 4, (1, 1), nxt=(1, 1), path=[(1, 1), (2, 1), (3, 1), (4, 1)], waiting=True)
     r = step(cfg, st, {2: waiting}, st.state, Always())

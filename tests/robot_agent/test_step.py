@@ -26,6 +26,7 @@ ROOM = GridMap.from_rows(["......", "......", "......"])  # 6 x 3
 
 
 def cfg(grid: GridMap, me: int, target, shield: str = BETA, roster=(1, 2), **kw) -> RobotConfig:
+    kw.setdefault("completeness", "strict")
     return RobotConfig(me, roster, grid, target, None, shield, **kw)
 
 
