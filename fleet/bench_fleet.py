@@ -51,6 +51,7 @@ SCEN = {"random-32-32-20": "random-32-32-20-random-1.scen"}
 SIZES = (8, 16, 32, 64)
 DROPS = (0.0, 0.1, 0.3, 0.5)
 SEEDS = 10
+RULES = ("reach", "strict")
 QUICK = {"maps": ("random-32-32-20", "warehouse"), "sizes": (8,), "drops": (0.0, 0.1), "seeds": 3}
 WAREHOUSE = {"shelf_rows": 10, "shelf_cols": 6, "shelf_len": 4}  # 33 x 33, 481 free cells
 
@@ -65,6 +66,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sizes", help=f"comma-separated fleet sizes (default {','.join(map(str, SIZES))})")
     p.add_argument("--drops", help=f"comma-separated drop rates (default {','.join(map(str, DROPS))})")
     p.add_argument("--seeds", type=int, default=None, help=f"seeds 0..S-1 per cell (default {SEEDS})")
+    p.add_argument("--completeness", default=None,
+                   help="comma-separated completeness rules to compare (default reach,strict)")
     p.add_argument("--max-ticks", type=int, default=None, help="tick budget of every run (overrides the cap)")
     p.add_argument("--max-ticks-cap", type=int, default=4000, help="cap on the default tick budget")
     p.add_argument("--stall-ticks", type=int, default=300,
@@ -85,6 +88,7 @@ class Job:
     max_ticks_cap: int
     stall_ticks: int
     maps_dir: str | None
+    completeness: str = "reach"
 
 
 def _csv(text: str | None, default: tuple, conv, name: str) -> tuple:
@@ -97,6 +101,15 @@ def _csv(text: str | None, default: tuple, conv, name: str) -> tuple:
     if not vals:
         raise UserError(name, "must not be empty")
     return vals
+
+
+def rules_from_args(args: argparse.Namespace) -> tuple[str, ...]:
+    """The completeness rules of the matrix (``--completeness``); UserError on an unknown one."""
+    rules = _csv(getattr(args, "completeness", None), RULES, str, "--completeness")
+    for r in rules:
+        if r not in RULES:
+            raise UserError("--completeness", f"unknown rule {r!r} (choose from {', '.join(RULES)})")
+    return rules
 
 
 def matrix_from_args(args: argparse.Namespace) -> tuple[tuple[str, ...], tuple[int, ...], tuple[float, ...], int]:
@@ -175,7 +188,7 @@ def instrumented():
 
 def run_job(job: Job) -> dict:
     """Simulate one (map, robots, drop, seed); the per-run record of the matrix."""
-    from fleet.sim import STUCK_TICKS, FleetSim, default_max_ticks
+    from fleet.sim import FleetSim, default_max_ticks, end_verdict
     from netem.loss import LinkSpec, LossNetwork
     from robot_agent.controller import shortest_lengths
     sc = scenario(job.map, job.robots, job.seed, job.maps_dir)
@@ -186,7 +199,8 @@ def run_job(job: Job) -> dict:
     _CPU.clear()
     stalled = False
     with instrumented():
-        sim = FleetSim(sc, "beta", LossNetwork(job.seed, LinkSpec(job.drop)), job.seed)
+        sim = FleetSim(sc, "beta", LossNetwork(job.seed, LinkSpec(job.drop)), job.seed,
+                       completeness=job.completeness)
         for cfg in sim.cfgs.values():  # the D tables are built before the robots start (Eq. 28)
             cfg.controller
         gc.collect()
@@ -203,17 +217,17 @@ def run_job(job: Job) -> dict:
             stalled = True
             res = sim.result
             res.arrived = [res.arrival_tick[i] is not None for i in sc.roster]
-            waiting = [i for i, a in zip(sc.roster, res.arrived) if not a]
-            res.deadlock = all(sim.still[i] >= STUCK_TICKS for i in waiting)
+            end_verdict(res, sim.still, sim.last_reason, sc.roster)
         wall = time.perf_counter() - t0
         gc.unfreeze()
     lat = np.asarray(_LAT, dtype=np.float64)
     cpu = np.asarray(_CPU, dtype=np.float64)
     ok = res.all_arrived
     return {"map": job.map, "robots": job.robots, "drop": job.drop, "seed": job.seed,
+            "completeness": job.completeness, "full_knowledge": res.full_knowledge,
             "ticks": res.ticks, "max_ticks": max_ticks, "all_arrived": ok, "arrived": sum(res.arrived),
             "violations": len(res.violations), "violation_examples": [str(v) for v in res.violations[:3]],
-            "deadlock": bool(res.deadlock) and not ok, "stalled": stalled and not ok,
+            "deadlock": bool(res.deadlock) and not ok, "stalled": (stalled or res.stalled) and not ok,
             "budget_exhausted": not ok and not stalled and res.ticks >= max_ticks,
             "makespan": res.makespan, "sum_of_costs": res.sum_of_costs,
             "lb_makespan": max(lb), "lb_sum_of_costs": sum(lb),
@@ -230,18 +244,41 @@ def _mean(xs: list) -> float | None:
     return float(sum(xs) / len(xs)) if xs else None
 
 
+def _median(xs: list) -> float | None:
+    xs = sorted(x for x in xs if x is not None)
+    return float(np.median(xs)) if xs else None
+
+
+def lossless_ratios(runs: list[dict]) -> None:
+    """Per successful run, its makespan over the lossless run's of the same map, N, seed and rule."""
+    base = {(r["map"], r["robots"], r["seed"], r["completeness"]): r["makespan"]
+            for r in runs if r["drop"] == 0.0}
+    for r in runs:
+        b = base.get((r["map"], r["robots"], r["seed"], r["completeness"]))
+        r["lossless_ratio"] = r["makespan"] / b if r["makespan"] is not None and b else None
+
+
 def aggregate(runs: list[dict]) -> list[dict]:
-    """One record per (map, robots, drop) over its seeds."""
+    """One record per (map, robots, drop, completeness) over its seeds."""
+    lossless_ratios(runs)
     cells: dict[tuple, list[dict]] = {}
     for r in runs:
-        cells.setdefault((r["map"], r["robots"], r["drop"]), []).append(r)
+        cells.setdefault((r["map"], r["robots"], r["drop"], r["completeness"]), []).append(r)
+    lossless = {(m, n, c): _median([r["makespan"] for r in rs])
+                for (m, n, d, c), rs in cells.items() if d == 0.0}
     out = []
-    for (m, n, d), rs in sorted(cells.items(), key=lambda kv: (MAPS.index(kv[0][0]), kv[0][1], kv[0][2])):
+    for (m, n, d, rule), rs in sorted(cells.items(), key=lambda kv: (MAPS.index(kv[0][0]), kv[0][1],
+                                                                     RULES.index(kv[0][3]), kv[0][2])):
+        med = _median([r["makespan"] for r in rs])
+        base = lossless.get((m, n, rule))
         lat = np.concatenate([r["latency"] for r in rs]) if rs else np.empty(0)
         cpu = np.concatenate([r["cpu"] for r in rs]) if rs else np.empty(0)
         robot_ticks = sum(r["ticks"] * r["robots"] for r in rs)
         out.append({
-            "map": m, "robots": n, "drop": d, "seeds": len(rs),
+            "map": m, "robots": n, "drop": d, "completeness": rule, "seeds": len(rs),
+            "makespan_median": med, "lossless_makespan_median": base,
+            "makespan_vs_lossless": med / base if med is not None and base else None,
+            "full_knowledge": _mean([r["full_knowledge"] for r in rs]),
             "success_rate": sum(r["all_arrived"] for r in rs) / len(rs),
             "robots_arrived": _mean([r["arrived"] for r in rs]),
             "arrived_fraction": _mean([r["arrived"] / r["robots"] for r in rs]),
@@ -272,13 +309,15 @@ def _f(x, spec: str) -> str:
 
 
 def markdown(cells: list[dict]) -> str:
-    hdr = ["map", "N", "drop", "seeds", "success", "arrived", "viol.", "deadl./stalled", "budget out",
-           "ticks", "makespan/LB", "SoC/LB", "avoid.", "lat. median ms", "lat. p99 ms", "cpu median ms",
-           "cpu p99 ms"]
-    rows = [[c["map"], str(c["robots"]), f"{c['drop']:g}", str(c["seeds"]), f"{c['success_rate']:.0%}",
+    hdr = ["map", "N", "rule", "drop", "seeds", "success", "arrived", "viol.", "deadl./stalled", "budget out",
+           "ticks", "makespan/LB", "SoC/LB", "median makespan vs lossless", "full knowl.", "avoid.",
+           "lat. median ms", "lat. p99 ms", "cpu median ms", "cpu p99 ms"]
+    rows = [[c["map"], str(c["robots"]), c["completeness"], f"{c['drop']:g}", str(c["seeds"]),
+             f"{c['success_rate']:.0%}",
              f"{c['robots_arrived']:.1f}/{c['robots']}", str(c["violations"]),
              f"{c['deadlocks']}/{c['stalled']}", str(c["budget_exhausted"]), _f(c["ticks"], ".0f"),
-             _f(c["makespan_ratio"], ".2f"), _f(c["soc_ratio"], ".2f"), _f(c["avoidance_trajectories"], ".1f"),
+             _f(c["makespan_ratio"], ".2f"), _f(c["soc_ratio"], ".2f"), _f(c["makespan_vs_lossless"], ".2f"),
+             _f(c["full_knowledge"], ".1%"), _f(c["avoidance_trajectories"], ".1f"),
              _f(c["latency_median_ms"], ".3f"), _f(c["latency_p99_ms"], ".3f"), _f(c["cpu_median_ms"], ".3f"),
              _f(c["cpu_p99_ms"], ".3f")] for c in cells]
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(hdr)]
@@ -297,19 +336,21 @@ def plot(cells: list[dict], path: Path) -> None:
     maps = [m for m in MAPS if any(c["map"] == m for c in cells)]
     fig, axes = plt.subplots(2, len(maps), figsize=(4 * len(maps), 6.5), squeeze=False, sharex=True)
     for j, m in enumerate(maps):
-        for n in sorted({c["robots"] for c in cells if c["map"] == m}):
-            cs = sorted((c for c in cells if c["map"] == m and c["robots"] == n), key=lambda c: c["drop"])
+        for n, rule in sorted({(c["robots"], c["completeness"]) for c in cells if c["map"] == m}):
+            cs = sorted((c for c in cells if c["map"] == m and c["robots"] == n and c["completeness"] == rule),
+                        key=lambda c: c["drop"])
             xs = [c["drop"] for c in cs]
-            axes[0][j].plot(xs, [c["success_rate"] for c in cs], marker="o", label=f"N={n}")
+            style = "-" if rule == "reach" else "--"
+            axes[0][j].plot(xs, [c["success_rate"] for c in cs], style, marker="o", label=f"N={n} {rule}")
             ys = [c["makespan_ratio"] if c["makespan_ratio"] is not None else math.nan for c in cs]
-            axes[1][j].plot(xs, ys, marker="o", label=f"N={n}")
+            axes[1][j].plot(xs, ys, style, marker="o", label=f"N={n} {rule}")
         axes[0][j].set_title(m)
         axes[0][j].set_ylim(-0.05, 1.05)
         axes[1][j].set_xlabel("drop rate")
     axes[0][0].set_ylabel("success rate (all arrived)")
     axes[1][0].set_ylabel("makespan / lower bound")
     axes[0][-1].legend(loc="best", fontsize="small")
-    fig.suptitle("fleet bench fleet: shield beta, fleet sim")
+    fig.suptitle("fleet bench fleet: shield beta, fleet sim (solid: reach, dashed: strict)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -328,7 +369,7 @@ def run_matrix(jobs: list[Job], workers: int, progress: bool = True) -> list[dic
             tty = sys.stderr.isatty()
             pre, post = ("\r\033[K", "") if tty else ("", "\n")
             sys.stderr.write(f"{pre}[{len(runs)}/{len(jobs)}] {el:.0f}s  {r['map']} "
-                             f"N={r['robots']} drop={r['drop']:g} seed={r['seed']}: "
+                             f"N={r['robots']} {r['completeness']} drop={r['drop']:g} seed={r['seed']}: "
                              f"{'all arrived' if r['all_arrived'] else 'not all'} in {r['ticks']} ticks, "
                              f"{r['violations']} violations{post}")
             sys.stderr.flush()
@@ -348,16 +389,17 @@ def run_matrix(jobs: list[Job], workers: int, progress: bool = True) -> list[dic
 
 def cmd_fleet(args: argparse.Namespace) -> int:
     maps, sizes, drops, seeds = matrix_from_args(args)
+    rules = rules_from_args(args)
     for m in maps:  # fail fast (exit 2) on missing maps and too-large fleets
         for n in sizes:
             scenario(m, n, 0, args.maps_dir)
-    jobs = [Job(m, n, d, s, args.max_ticks, args.max_ticks_cap, args.stall_ticks, args.maps_dir)
-            for m in maps for n in sizes for d in drops for s in range(seeds)]
+    jobs = [Job(m, n, d, s, args.max_ticks, args.max_ticks_cap, args.stall_ticks, args.maps_dir, c)
+            for m in maps for n in sizes for d in drops for s in range(seeds) for c in rules]
     t0 = time.perf_counter()
     runs = run_matrix(jobs, args.workers, progress=sys.stderr.isatty() or bool(args.out))
     cells = aggregate(runs)
     meta = {"maps": list(maps), "sizes": list(sizes), "drops": list(drops), "seeds": seeds,
-            "shield": "beta", "max_ticks": args.max_ticks, "max_ticks_cap": args.max_ticks_cap,
+            "shield": "beta", "completeness": list(rules), "max_ticks": args.max_ticks, "max_ticks_cap": args.max_ticks_cap,
             "stall_ticks": args.stall_ticks, "workers": args.workers,
             "wall_seconds": round(time.perf_counter() - t0, 1), "warehouse": WAREHOUSE}
     doc = {"config": meta, "cells": cells,

@@ -252,25 +252,30 @@ class FleetSim:
     def _deliver(self, k: int, sent: dict[int, Packet]) -> None:
         """Step 5 through the loss model: one decision per directed link, as the relay does."""
         rows = []
-        res = self.result
-        for i in self.sc.roster:
+        res, decide, pending, roster = self.result, self.net.decide, self.pending, self.sc.roster
+        sent_n = dropped = late = 0
+        for i in roster:
             p = sent.get(i)
-            if p is not None:
+            if p is not None and self.sink is not None:
                 self._emit(keys.robot_key(keys.PACKET, i), encode_packet(p))
-            for j in self.sc.roster:
+            gone = "halted" if i in res.halted else "withheld"
+            for j in roster:
                 if j == i:
                     continue
-                d = self.net.decide(i, j)
+                d = decide(i, j)
                 if p is None:
-                    rows.append((i, j, 0, "halted" if i in res.halted else "withheld", 0))
+                    rows.append((i, j, 0, gone, 0))
                     continue
-                res.packets_sent += 1
-                res.packets_dropped += d.copies == 0
-                res.packets_late += d.reason == "late"
+                sent_n += 1
                 if d.copies:
-                    at = k + 1 + d.late
-                    self.pending.setdefault(at, {}).setdefault(j, []).extend([p] * d.copies)
+                    pending.setdefault(k + 1 + d.late, {}).setdefault(j, []).extend([p] * d.copies)
+                else:
+                    dropped += 1
+                late += d.reason == "late"
                 rows.append((i, j, d.copies, d.reason, d.late))
+        res.packets_sent += sent_n
+        res.packets_dropped += dropped
+        res.packets_late += late
         self._emit(keys.DELIVERY, protocol.Delivery(k, tuple(rows)))
 
     def _poses(self) -> protocol.Poses:

@@ -108,7 +108,8 @@ class LossNetwork:
         if link is None:
             link = self._links[(sender, receiver)] = _Link(random.Random(f"netem:{self.seed}:{sender}:{receiver}"))
         spec = self.spec(sender, receiver)
-        u_loss, u_state, u_delay, u_dup = (link.rng.random() for _ in range(4))
+        r = link.rng.random
+        u_loss, u_state, u_delay, u_dup = r(), r(), r(), r()
         if spec.ge is not None:
             p, r, one_minus_h, one_minus_k = spec.ge
             lost = u_loss < (one_minus_h if link.bad else one_minus_k)

@@ -10,7 +10,6 @@ cell's cells sorted by distance, so ``Ball(c, a)`` is a prefix of one list.
 from __future__ import annotations
 
 from bisect import bisect_right
-from collections import deque
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -34,6 +33,9 @@ class ReachTable:
     def __init__(self, grid: GridMap) -> None:
         self.grid = grid
         self._src: dict[Cell, _Source] = {}
+        free = set(grid.free_cells())
+        self._nbrs: dict[Cell, tuple[Cell, ...]] = {
+            c: tuple(n for n in ((c[0] + dx, c[1] + dy) for dx, dy in _STEPS) if n in free) for c in free}
 
     def _source(self, c: Cell) -> _Source:
         s = self._src.get(c)
@@ -42,21 +44,20 @@ class ReachTable:
         return s
 
     def _bfs(self, c: Cell) -> _Source:
-        grid = self.grid
-        if not grid.is_free(c):
+        nbrs = self._nbrs
+        if c not in nbrs:
             return _Source({}, (), ())
         dist = {c: 0}
         order = [c]
-        q = deque(order)
-        while q:
-            x, y = cur = q.popleft()
+        i = 0
+        while i < len(order):  # the list is the FIFO queue
+            cur = order[i]
+            i += 1
             d = dist[cur] + 1
-            for dx, dy in _STEPS:
-                n = (x + dx, y + dy)
-                if n not in dist and grid.is_free(n):
+            for n in nbrs[cur]:
+                if n not in dist:
                     dist[n] = d
                     order.append(n)
-                    q.append(n)
         return _Source(dist, tuple(order), tuple(dist[o] for o in order))
 
     def distance(self, a: Cell, b: Cell) -> int:

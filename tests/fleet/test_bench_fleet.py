@@ -16,12 +16,13 @@ def quick_jobs() -> list[Job]:
                               max_ticks_cap=4000, stall_ticks=300, workers=1)
     maps, sizes, drops, seeds = matrix_from_args(args)
     assert (len(maps), sizes, len(drops), seeds) == (2, (8,), 2, 3)
-    return [Job(m, n, d, s, None, 4000, 300, None) for m in maps for n in sizes for d in drops for s in range(seeds)]
+    return [Job(m, n, d, s, None, 4000, 300, None, c) for m in maps for n in sizes for d in drops
+            for s in range(seeds) for c in bench_fleet.RULES]
 
 
 def test_quick_matrix_has_zero_invariant_violations() -> None:
     runs = run_matrix(quick_jobs(), workers=1, progress=False)
-    assert len(runs) == 12
+    assert len(runs) == 24
     for r in runs:
         assert r["violations"] == 0, r["violation_examples"]
         assert r["latency"].size == r["cpu"].size == r["ticks"] * r["robots"]  # one sample per robot-tick
@@ -30,13 +31,21 @@ def test_quick_matrix_has_zero_invariant_violations() -> None:
             assert r["makespan"] > r["lb_makespan"]  # nobody translates at tick 0
             assert r["sum_of_costs"] >= r["lb_sum_of_costs"]
     cells = aggregate(runs)
-    assert len(cells) == 4 and all(c["violations"] == 0 and c["seeds"] == 3 for c in cells)
+    assert len(cells) == 8 and all(c["violations"] == 0 and c["seeds"] == 3 for c in cells)
+    assert {c["completeness"] for c in cells} == {"reach", "strict"}
+    for c in cells:  # the lossless cell is its own baseline; a lossy one is compared with it
+        if c["drop"] == 0.0 and c["makespan_vs_lossless"] is not None:
+            assert c["makespan_vs_lossless"] == 1.0
+    for r in runs:
+        if r["drop"] == 0.0 and r["all_arrived"]:
+            assert r["lossless_ratio"] == 1.0
     table = markdown(cells)
     assert table.count("\n") == 2 + len(cells) and "random-32-32-20" in table
 
 
 def test_cli_writes_json_markdown_and_plot(tmp_path, capsys) -> None:
     assert main(["bench", "fleet", "--maps", "warehouse", "--sizes", "4", "--drops", "0", "--seeds", "1",
+                 "--completeness", "reach",
                  "--workers", "1", "--json", "--out", str(tmp_path)]) == 0
     doc = json.loads(capsys.readouterr().out)
     (cell,) = doc["cells"]
@@ -56,6 +65,7 @@ def test_cli_writes_json_markdown_and_plot(tmp_path, capsys) -> None:
     (["--max-ticks", "0"], "--max-ticks"),
     (["--stall-ticks", "-1"], "--stall-ticks"),
     (["--workers", "0"], "--workers"),
+    (["--completeness", "loose"], "--completeness"),
     (["--maps", "empty-32-32", "--maps-dir", "{missing}"], "--maps-dir"),
     (["--maps", "warehouse", "--sizes", "100000"], "--robots"),
 ])

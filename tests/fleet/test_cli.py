@@ -22,6 +22,15 @@ def test_sim_json_beta_all_arrive(capsys) -> None:
     assert s["all_arrived"] and s["collisions"] == 0 and s["robots"] == 4 and s["drop"] == 0.1
 
 
+def test_sim_json_reports_the_rule_knowledge_and_halts(capsys) -> None:
+    assert main(["sim", "--drop", "0.3", "--halt", "4@5", "--rejoin", "4@30", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["completeness"] == "reach" and s["all_arrived"] and not s["stalled"] and not s["deadlock"]
+    assert 0.0 < s["full_knowledge"] < 1.0 and s["halted"] == {}
+    assert main(["sim", "--completeness", "strict", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["completeness"] == "strict"
+
+
 def test_sim_alpha_deadlock_exits_1(capsys) -> None:
     assert main(["sim", "--scenario", "paper-n3", "--shield", "alpha", "--json"]) == 1
     s = json.loads(capsys.readouterr().out)
@@ -40,6 +49,12 @@ def test_max_ticks_exits_1(capsys) -> None:
     (["sim", "--link", "2-1=1"], "--link"),
     (["sim", "--link", "9:1=1.0"], "--link"),
     (["sim", "--max-ticks", "0"], "--max-ticks"),
+    (["sim", "--halt", "2"], "--halt"),
+    (["sim", "--halt", "9@3"], "--halt"),
+    (["sim", "--halt", "2@3", "--halt", "2@5"], "--halt"),
+    (["sim", "--rejoin", "2@5"], "--rejoin"),
+    (["sim", "--halt", "2@5", "--rejoin", "2@5"], "--rejoin"),
+    (["sim", "--tick-s", "0"], "--tick-s"),
     (["sim", "--robots", "3"], "--robots"),
     (["sim", "--map", "/nonexistent.map"], "/nonexistent.map"),
     (["bench", "states", "--max-n", "0"], "--max-n"),

@@ -47,3 +47,33 @@ def test_a_shield_that_lets_everything_through_is_caught_and_exits_3(monkeypatch
     monkeypatch.setattr(fleet.sim, "step", reckless)
     assert main(["sim", "--scenario", "paper-n3", "--max-ticks", "60"]) == 3
     assert "VIOLATION" in capsys.readouterr().out
+
+
+def no_widening(monkeypatch) -> None:
+    """A shield that checks only the last known cells: every memory entry is treated as fresh."""
+    import robot_agent.step as core
+    from robot_agent.memory import Peer, ReachView
+    real = core.reach_view
+
+    def last_known_only(grid, others, tick, memory, starts, news=None):
+        view = real(grid, others, tick, memory, starts, *(() if news is None else (news,)))
+        return ReachView(grid, tuple(Peer(p.robot, p.packet, 0, p.halted) for p in view.peers))
+
+    monkeypatch.setattr(core, "reach_view", last_known_only)
+
+
+def test_a_shield_that_skips_the_widening_is_caught_by_the_online_monitor(monkeypatch) -> None:
+    """Under reach with heavy loss, checking only {cell, next} of stale packets lets robots enter
+    cells another robot may occupy; the ledger's independent reach sets flag it."""
+    from fleet.scenario import load_scenario
+    from fleet.sim import FleetSim
+    from netem.loss import LinkSpec, LossNetwork
+    sc = load_scenario("warehouse-large")
+    honest = [FleetSim(sc, "beta", LossNetwork(s, LinkSpec(drop=0.6)), s).run(300) for s in range(3)]
+    assert all(r.violations == [] for r in honest)
+    no_widening(monkeypatch)
+    found = []
+    for s in range(3):
+        res = FleetSim(sc, "beta", LossNetwork(s, LinkSpec(drop=0.6)), s).run(300)
+        found += res.violations
+    assert any(v.kind == "entered a cell in another robot's reach set" for v in found), found[:3]

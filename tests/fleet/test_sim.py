@@ -159,3 +159,65 @@ def test_per_link_cut_under_reach_lets_the_receiver_move_outside_the_reach_set()
     # R_2(k) = Ball(start_2, a) with a = (k - 1) - (-1) = k: every entered cell lies outside it
     assert moves and sim.result.violations == []
     assert all(dist(start2, c) > k for k, c in moves), moves
+
+
+@st.composite
+def link_specs(draw) -> LinkSpec:
+    ge = draw(st.one_of(st.none(), st.tuples(*(st.sampled_from([0.0, 0.05, 0.3, 0.8, 1.0]),) * 4)))
+    return LinkSpec(drop=draw(st.sampled_from([0.0, 0.1, 0.3, 0.5, 0.8, 0.95])), ge=ge,
+                    delay_s=draw(st.sampled_from([0.0, 0.5, 0.9, 1.5])),
+                    jitter_s=draw(st.sampled_from([0.0, 0.4, 1.0, 2.5])),
+                    duplicate=draw(st.sampled_from([0.0, 0.2])))
+
+
+@st.composite
+def faults(draw, sc: Scenario) -> tuple:
+    from fleet.sim import Fault
+    halts, rejoins = [], []
+    for r in sc.robots:
+        if draw(st.integers(0, 3)) == 0:
+            k = draw(st.integers(0, 40))
+            halts.append(Fault(r.robot_id, k))
+            if draw(st.booleans()):
+                rejoins.append(Fault(r.robot_id, k + draw(st.integers(1, 30))))
+    return tuple(halts), tuple(rejoins)
+
+
+@pytest.mark.parametrize("completeness", RULES)
+@pytest.mark.parametrize("shield", ["alpha", "beta"])
+@settings(max_examples=40, deadline=None)
+@given(data=st.data(), seed=st.integers(0, 10**6))
+def test_loss_bursts_delay_reordering_duplicates_halts_and_rejoins_keep_the_invariants(
+        completeness: str, shield: str, data, seed: int) -> None:
+    """Late packets arrive out of order (jitter beyond the tick), robots halt and rejoin."""
+    sc = data.draw(fleets())
+    net = LossNetwork(seed, data.draw(link_specs()), deadline_s=1.0)
+    halts, rejoins = data.draw(faults(sc))
+    sim = FleetSim(sc, shield, net, seed, completeness=completeness, halts=halts, rejoins=rejoins)
+    res = sim.run(120)
+    assert res.violations == []
+    if completeness == "reach" and net.default.jitter_s + net.default.delay_s > 1.0 and res.packets_sent:
+        assert res.packets_late >= 0 and sim.net.keep_late
+
+
+def test_delay_and_jitter_make_packets_late_in_fleet_sim_as_in_fleet_run() -> None:
+    """--delay 0.8 --jitter 0.4 with 1 s ticks: about half the packets miss the next tick."""
+    sc = load_scenario("paper-n4")
+    for rule in RULES:
+        res = FleetSim(sc, "beta", LossNetwork(0, LinkSpec(delay_s=0.8, jitter_s=0.4), deadline_s=1.0), 0,
+                       completeness=rule).run(400)
+        assert res.violations == [] and res.all_arrived
+        assert 0.35 < res.packets_late / res.packets_sent < 0.65
+        assert (res.packets_dropped == res.packets_late) is (rule == "strict")  # strict: late is lost
+
+
+def test_a_halted_robot_is_passed_and_a_rejoined_one_arrives() -> None:
+    from fleet.sim import Fault
+    sc = load_scenario("paper-n4")
+    sim = FleetSim(sc, "beta", LossNetwork(0, LinkSpec(drop=0.2)), 0, halts=(Fault(4, 5),), rejoins=(Fault(4, 40),))
+    res = sim.run(600)
+    assert res.violations == [] and res.all_arrived and res.halted == {}
+    halted = FleetSim(sc, "beta", LossNetwork(0, LinkSpec(drop=0.2)), 0, halts=(Fault(4, 5),))
+    res2 = halted.run(300)
+    assert res2.violations == [] and res2.halted == {4: 5}
+    assert res2.arrived[:3] == [True, True, True] and not res2.arrived[3]
