@@ -77,6 +77,7 @@ class Ledger:
         self.roster = tuple(roster)
         self.completeness, self.beta = completeness, beta
         self.dist = Distances(grid)
+        self.starts = dict(starts)
         self.mem: dict[int, dict[int, Known]] = {
             i: {j: Known(-1, starts[j], starts[j], frozenset(), False) for j in self.roster if j != i}
             for i in self.roster}
@@ -88,6 +89,10 @@ class Ledger:
               rejoined: Iterable[tuple[int, int, Cell]] = ()) -> None:
         """Step 1 of tick k: ``arrivals[i]`` is every copy delivered to i for tick k."""
         self.tick, self.halted = k, dict(halted)
+        rejoined = tuple(rejoined)
+        for j, _k_r, _cell in rejoined:  # the new controller knows nothing yet, but this tick's news
+            self.mem[j] = {i: Known(-1, self.starts[i], self.starts[i], frozenset(), False)
+                           for i in self.roster if i != j}
         for i in self.roster:
             got = list(arrivals.get(i, ()))
             self.copies[i] = {}

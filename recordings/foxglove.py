@@ -162,7 +162,9 @@ class FoxgloveDeriver:
     def from_meta(meta: dict[str, Any]) -> "FoxgloveDeriver | None":
         """A deriver for a run described by ``recordings.writer.run_metadata``; None if it lacks a map."""
         try:
-            grid = GridMap.from_rows(list(meta["map_rows"]), float(meta["grid"]))
+            o = meta.get("origin")
+            grid = GridMap.from_rows(list(meta["map_rows"]), float(meta["grid"]),
+                                     (int(o[0]), int(o[1])) if isinstance(o, (list, tuple)) and len(o) == 2 else None)
             targets = {int(k): tuple(v[0]) for k, v in dict(meta.get("targets", {})).items()}
             return FoxgloveDeriver(grid, [int(r) for r in meta["robots"]], float(meta["robot_radius"]), targets)
         except (KeyError, TypeError, ValueError):

@@ -2,14 +2,14 @@
 
 Duration in ticks and seconds, the robots, scenario and seed, the message count of every channel,
 per directed link the packets offered and dropped with the effective drop rate (from
-``relay/delivery``), shield overrides per robot, and whether every robot arrived (from the run's
+``relay/delivery``), the completeness rule, shield overrides per robot, and whether every robot arrived (from the run's
 ``fleet/summary`` when recorded, and independently from the robots' final states).
 """
 from __future__ import annotations
 
 from typing import Any
 
-from recordings.model import Recording
+from recordings.model import NOT_SENT, Recording
 
 
 def _arrived(rec: Recording) -> dict[int, bool]:
@@ -26,16 +26,21 @@ def _arrived(rec: Recording) -> dict[int, bool]:
 
 
 def link_stats(rec: Recording) -> dict[str, dict[str, Any]]:
-    """``"S:R"`` -> offered, delivered, dropped (lost or late), duplicated, drop_rate."""
+    """``"S:R"`` -> offered, delivered, dropped (lost, or late under ``strict``), late (delayed past
+    the tick: lost under ``strict``, delivered at a later tick under ``reach``), duplicated,
+    drop_rate; packets never sent (the sender withheld it or was halted) are counted as ``not_sent``."""
     links: dict[tuple[int, int], dict[str, Any]] = {}
     for rows in rec.deliveries.values():
-        for s, r, copies, reason in rows:
+        for s, r, copies, reason, _late in rows:
             st = links.setdefault((int(s), int(r)), {"offered": 0, "delivered": 0, "dropped": 0, "late": 0,
-                                                     "duplicated": 0})
+                                                     "duplicated": 0, "not_sent": 0})
+            if reason in NOT_SENT and not copies:
+                st["not_sent"] += 1
+                continue
             st["offered"] += 1
+            st["late"] += reason == "late"
             if copies == 0:
                 st["dropped"] += 1
-                st["late"] += reason == "late"
             else:
                 st["delivered"] += 1
                 st["duplicated"] += copies > 1
@@ -76,6 +81,8 @@ def summarize(rec: Recording) -> dict[str, Any]:
         "scenario": meta.get("scenario", ""),
         "seed": meta.get("seed"),
         "shield": meta.get("shield", ""),
+        "completeness": rec.completeness,
+        "completeness_recorded": "completeness" in meta,
         "loss_model": meta.get("loss_model"),
         "robots": list(rec.roster),
         "ticks": len(ticks),
@@ -90,6 +97,7 @@ def summarize(rec: Recording) -> dict[str, Any]:
         "packets_sent": offered,
         "packets_dropped": dropped,
         "drop_rate": round(dropped / offered, 4) if offered else 0.0,
+        "packets_late": sum(v["late"] for v in links.values()),
         "links": links,
         "shield_overrides": sum(overrides.values()),
         "shield_overrides_per_robot": overrides,
@@ -107,6 +115,8 @@ def format_info(s: dict[str, Any]) -> str:
     lines = [f"File:              {s['file']}{'' if s['complete'] else '  (TRUNCATED: ' + s['truncated'] + ')'}",
              f"Recorded by:       {s['source']}   ({s['library']})",
              f"Scenario:          {s['scenario']}   shield {s['shield']}   seed {s['seed']}",
+             f"Completeness:      {s['completeness']}"
+             + ("" if s["completeness_recorded"] else "   (not recorded: a recording before the rule was; read as strict)"),
              f"Robots:            {len(s['robots'])} ({', '.join(f'MR{r}' for r in s['robots'])})",
              f"Duration:          {s['ticks']} ticks (ticks {s['first_tick']}..{s['last_tick']}), "
              f"{s['duration_s']:.3f} s recorded" + (f", {s['sim_time_s']:.3f} s simulated" if s['sim_time_s'] else ""),
@@ -118,7 +128,8 @@ def format_info(s: dict[str, Any]) -> str:
     if s["undecodable"]:
         lines.append(f"Undecodable:       {s['undecodable']}")
     lines.append(f"Packets:           {s['packets_sent']} sent, {s['packets_dropped']} dropped "
-                 f"(effective drop rate {s['drop_rate']:.3f})")
+                 f"(effective drop rate {s['drop_rate']:.3f})"
+                 + (f", {s['packets_late']} late" if s["packets_late"] else ""))
     for link, st in s["links"].items():
         lines.append(f"  {link:>7}  sent {st['offered']:5d}  dropped {st['dropped']:5d}  rate {st['drop_rate']:.3f}"
                      + (f"  late {st['late']}" if st["late"] else "")

@@ -23,6 +23,7 @@ from robot_agent.grid import Cell, GridMap
 from robot_agent.packet import Packet, PacketError, decode_packet
 
 RUN_METADATA = "run"
+NOT_SENT = ("withheld", "halted")  # delivery-row reasons of a packet that was never sent
 STRING_KEYS = frozenset({"scenario", "shield", "command_line", "source", "created_wall_clock", "prefix",
                          "log_time"})
 
@@ -65,7 +66,7 @@ class Recording:
     decisions: dict[int, dict[int, protocol.Decision]] = field(default_factory=dict)
     packets: dict[int, dict[int, tuple[Packet, bytes]]] = field(default_factory=dict)
     poses: dict[int, protocol.Poses] = field(default_factory=dict)
-    deliveries: dict[int, list[tuple[int, int, int, str]]] = field(default_factory=dict)
+    deliveries: dict[int, list[tuple[int, int, int, str, int]]] = field(default_factory=dict)  # + late
     tick_messages: dict[int, protocol.Tick] = field(default_factory=dict)
     commands: dict[int, dict[int, protocol.Command]] = field(default_factory=dict)
     events: list[protocol.Event] = field(default_factory=list)
@@ -82,7 +83,40 @@ class Recording:
 
     @property
     def grid(self) -> GridMap:
-        return GridMap.from_rows(list(self.meta["map_rows"]), float(self.meta["grid"]))
+        """The map, with the recorded metres-to-cell origin (older recordings: the default one)."""
+        origin = self.meta.get("origin")
+        o = (int(origin[0]), int(origin[1])) if isinstance(origin, (list, tuple)) and len(origin) == 2 else None
+        return GridMap.from_rows(list(self.meta["map_rows"]), float(self.meta["grid"]), o)
+
+    @property
+    def completeness(self) -> str:
+        """The completeness rule of the run; a recording made before it was recorded is 'strict'."""
+        return str(self.meta.get("completeness", "strict"))
+
+    @property
+    def has_deliveries(self) -> bool:
+        """Whether the packets' per-link fates (``relay/delivery``) were recorded."""
+        return bool(self.deliveries)
+
+    def news(self, tick: int) -> tuple[dict[int, int], tuple[tuple[int, int, Cell], ...]]:
+        """``Tick(tick)``'s halted robots (robot -> k_h) and rejoins (robot, k_r, cell)."""
+        t = self.tick_messages.get(tick)
+        if t is None:
+            return {}, ()
+        halted = {int(r): int(kh) for r, kh in t.halted}
+        rejoined = tuple((int(r), int(kr), (int(x), int(y))) for r, kr, x, y in t.rejoined)
+        return halted, rejoined
+
+    def not_sent(self, tick: int, robot: int) -> str:
+        """Why ``robot`` sent no packet at ``tick`` ('' when nothing says so): the runtime's
+        ``robot/*/withheld``, or a ``withheld``/``halted`` delivery row."""
+        why = self.withheld.get((tick, robot), "")
+        if why:
+            return why
+        for s, _r, copies, reason, _late in self.deliveries.get(tick, ()):
+            if s == robot and not copies and reason in NOT_SENT:
+                return reason
+        return ""
 
     @property
     def r_d(self) -> float:
@@ -161,6 +195,17 @@ def load(path: str | Path, allow_truncated: bool = False) -> Recording:
     return rec
 
 
+def _delivery_row(r: Any) -> tuple[int, int, int, str, int] | None:
+    """(sender, receiver, copies, reason, late); a 4-column row (older recordings) has late 0."""
+    try:
+        if len(r) not in (4, 5):
+            return None
+        late = int(r[4]) if len(r) == 5 else 0
+        return (int(r[0]), int(r[1]), int(r[2]), str(r[3]), late)
+    except (TypeError, ValueError):
+        return None
+
+
 def _index(rec: Recording, topic: str, data: bytes) -> None:
     if topic.startswith("foxglove/") or topic == keys.INBOX:
         return  # derived channels; inbox copies are the packets again
@@ -192,7 +237,13 @@ def _index(rec: Recording, topic: str, data: bytes) -> None:
     elif isinstance(msg, protocol.Tick):
         rec.tick_messages.setdefault(msg.tick, msg)
     elif isinstance(msg, protocol.Delivery):
-        rec.deliveries.setdefault(msg.tick, []).extend(tuple(r) for r in msg.links)
+        rows = rec.deliveries.setdefault(msg.tick, [])
+        for r in msg.links:
+            row = _delivery_row(r)
+            if row is None:
+                _count(rec.undecodable, topic)
+            else:
+                rows.append(row)
     elif isinstance(msg, protocol.Command):
         rec.commands.setdefault(msg.tick, {}).setdefault(msg.robot, msg)
     elif isinstance(msg, protocol.Event):

@@ -138,7 +138,8 @@ def cmd_record(args: argparse.Namespace) -> int:
     if args.command_line:
         extra["command_line"] = args.command_line
     out = args.out or str(default_path(sc.name))
-    meta = run_metadata(sc, args.shield, args.seed, net, args.source, **extra)
+    meta = run_metadata(sc, args.shield, args.seed, net, args.source,
+                        completeness=getattr(args, "completeness", "reach"), **extra)
     session = zenoh_session(args.mode, args.connect, args.listen, args.zenoh_config)
     writer: McapRecorder | None = None
     old = {}

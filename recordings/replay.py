@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import msgpack
 
 from fleet import keys
-from recordings.model import Recording, message_tick
+from recordings.model import NOT_SENT, Recording, message_tick
 from recordings.reader import RawMessage
 from robot_agent.abstraction import Input
 
@@ -45,11 +45,13 @@ def timeline(rec: Recording) -> Iterator[str]:
     for e in rec.events:
         events_by_tick.setdefault(e.tick, []).append(e)
     for k in rec.ticks:
-        rows = rec.deliveries.get(k, [])
-        lost = [f"{s}->{r}" + ("(late)" if why == "late" else "") for s, r, copies, why in rows if copies == 0]
+        rows = [r for r in rec.deliveries.get(k, []) if r[3] not in NOT_SENT]
+        lost = [f"{s}->{r}" + ("(late)" if why == "late" else "") for s, r, copies, why, _ in rows if copies == 0]
+        late = [f"{s}->{r}(+{n})" for s, r, copies, why, n in rows if copies and why == "late"]
         head = f"tick {k:4d}"
         if rows:
-            head += f"   packets {len(rows) - len(lost)}/{len(rows)} delivered" + (f", lost {' '.join(lost)}" if lost else "")
+            head += (f"   packets {len(rows) - len(lost)}/{len(rows)} delivered" + (f", lost {' '.join(lost)}" if lost else "")
+                     + (f", late {' '.join(late)}" if late else ""))
         yield head
         for i in rec.roster:
             d = rec.decisions.get(k, {}).get(i)

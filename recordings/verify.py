@@ -2,6 +2,14 @@
 
 This is deliberately a second implementation, sharing nothing with ``fleet.monitor`` (the online
 monitor of the simulation and the world): it reads only recorded messages and the run metadata.
+What every robot *knew* is never taken from the robot's own account (``Decision.inbox``): it is
+rebuilt by :class:`fleet.ledger.Ledger` (the reference implementation of the completeness rule,
+shared with no robot code) from the recorded packets (``robot/*/packet``, by sender and tick),
+their per-link fates (``relay/delivery`` rows ``(sender, receiver, copies, reason[, late])``: the
+copies of a packet of tick t arrive in the inbox of tick ``t + 1 + late``), and the world's
+``Tick`` news (halted and rejoined robots, docs/semantics.md 3b).  A rejoined robot starts again
+with an empty memory.  A recording without any ``relay/delivery`` falls back to the robots'
+own account (``Decision.received``, else ``Decision.inbox``), and the report says so.
 
 Two views of where the robots were are checked separately, so tampering with either shows:
 
@@ -14,32 +22,57 @@ For every tick k with a "before" (start of k) and an "after" (start of k+1) the 
 
 1. ``two robots in one cell``: no cell holds two robots (also at the first tick);
 2. ``swap``: no two robots exchange cells during one tick;
-3. ``translation with an incomplete inbox``: a robot that changed cell had accepted, for tick
-   k-1, a packet from every other robot (``Decision.inbox``);
+3. ``translation with an incomplete inbox`` (``strict``): a robot that changed cell had exactly
+   one copy of every other robot's packet of tick k-1 in its rebuilt inbox (duplicates count as
+   missing);
 4. ``entered a cell it had not announced``: a robot that changed cell entered the next cell its
    packet of tick k-1 announced (so nobody moves at tick 0);
-5. ``entered a cell blocked by another robot``: the cell is not in the blocked set of another
-   robot's packet of tick k-1 (the blocked sets in force during tick k);
+5. ``entered a cell blocked by another robot``: ``strict``: the cell is not in the blocked set of
+   another robot's packet of tick k-1; ``reach``: not in the blocked set of a packet of tick k-1
+   the robot held (a fresh one);
+6. ``entered a cell in another robot's reach set``: the cell lies outside every other robot's
+   reach set ``R_j(k)`` rebuilt from the robot's memory (``reach``; under ``strict``, with a
+   complete inbox, ``R_j`` is j's cell and announced next cell);
+7. ``entered a cell another robot announced``: the cell is not the next cell another robot j
+   announced at tick k-1, unless j was in it;
+
+on every recorded packet of tick k:
+
+8. ``announced another robot's cell``: a next cell other than the sender's own is not the last
+   known cell of another robot in the sender's rebuilt memory at tick k (``strict``: of a robot
+   whose packet of tick k-1 it received);
 
 and on every recorded pose:
 
-6. ``centre distance below 2 r_d``: robot centres are at least 2 r_d apart;
-7. ``pose outside relation R``: |x - x^|, |y - y^| <= g/2 and |theta - theta^| <= 0.01 rad (Eq. 27).
+9. ``centre distance below 2 r_d``: robot centres are at least 2 r_d apart;
+10. ``pose outside relation R``: |x - x^|, |y - y^| <= g/2 and |theta - theta^| <= 0.01 rad (Eq. 27).
 """
 from __future__ import annotations
 
 import math
+import re
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
+from fleet.ledger import Known, Ledger
 from recordings.model import Recording
 from robot_agent.grid import Cell
+from robot_agent.packet import Packet
 
 ANGLE_TOL = 0.01  # rad, relation R (Eq. 27)
 EPS = 1e-9
+STRICT, REACH = "strict", "reach"
 
 KINDS = ("two robots in one cell", "swap", "translation with an incomplete inbox",
          "entered a cell it had not announced", "entered a cell blocked by another robot",
-         "centre distance below 2 r_d", "pose outside relation R")
+         "centre distance below 2 r_d", "pose outside relation R",
+         "entered a cell in another robot's reach set", "entered a cell another robot announced",
+         "announced another robot's cell")
+INCOMPLETE, UNANNOUNCED, BLOCKED = KINDS[2], KINDS[3], KINDS[4]
+REACH_SET, ANNOUNCED_BY_OTHER, ANNOUNCED_OTHERS_CELL = KINDS[7], KINDS[8], KINDS[9]
+PACKETS_VIEW = "robot/*/packet"
+FROM_DELIVERIES = "relay/delivery"
+FROM_DECISIONS = "robot/*/decision (no relay/delivery recorded: the robots' own account)"
 
 
 @dataclass(frozen=True)
@@ -69,6 +102,9 @@ class Report:
     poses_checked: int = 0
     physical_poses: bool = False
     min_distance: float | None = None
+    completeness: str = STRICT
+    knowledge: str = FROM_DELIVERIES    # where the robots' knowledge was rebuilt from
+    packets_checked: int = 0
     findings: list[Finding] = field(default_factory=list)
 
     @property
@@ -96,36 +132,137 @@ def _occupancy(tick: int, cells: dict[int, Cell], view: str) -> list[Finding]:
             for c, ids in sorted(by.items()) if len(ids) > 1]
 
 
+# --- the rebuilt knowledge -------------------------------------------------------------------
+
+def _arrivals(rec: Recording) -> dict[int, dict[int, list[Packet]]]:
+    """Arrival tick -> receiver -> every copy delivered to it, from the packets and their fates."""
+    out: dict[int, dict[int, list[Packet]]] = {}
+    if rec.has_deliveries:
+        for t, rows in rec.deliveries.items():
+            sent = rec.packets.get(t, {})
+            for s, r, copies, _reason, late in rows:
+                if copies > 0 and s in sent:
+                    out.setdefault(t + 1 + max(0, late), {}).setdefault(r, []).extend([sent[s][0]] * copies)
+        return out
+    for k, per in rec.decisions.items():   # fallback: the robots' own account
+        for i, d in per.items():
+            got: list[Packet] = []
+            pairs = d.received or tuple((j, k - 1) for j in d.inbox)
+            for s, t in pairs:
+                p = rec.packets.get(t, {}).get(s)
+                if p is not None:
+                    got.append(p[0])
+            out.setdefault(k, {})[i] = got
+    return out
+
+
+class Knowledge:
+    """The :class:`fleet.ledger.Ledger` driven through a recording, one tick at a time."""
+
+    def __init__(self, rec: Recording) -> None:
+        self.rec = rec
+        self.completeness = rec.completeness
+        starts = {i: c for i, (c, _h) in rec.starts.items()}
+        roster = rec.roster
+        for i in roster:
+            if i not in starts:  # no start recorded: only the first recorded cell can stand for it
+                first = min(rec.decisions, default=None)
+                c = rec.decision_cells(first).get(i) if first is not None else None
+                starts[i] = c or rec.pose_cells(min(rec.poses, default=0)).get(i) or (0, 0)
+        self.starts = starts
+        self.ledger = Ledger(rec.grid, roster, starts, self.completeness, rec.meta.get("shield") == "beta")
+        self.arrivals = _arrivals(rec)
+        self.halted: dict[int, int] = {}
+
+    def ticks(self, first: int, last: int) -> Iterator[int]:
+        """Advance the ledger through ticks ``first..last``; yields each tick once it is begun."""
+        for k in range(first, last + 1):
+            halted, rejoined = self.rec.news(k)
+            for j, _kr, _cell in rejoined:   # docs/semantics.md 3b: a new controller, an empty memory
+                self.ledger.mem[j] = {o: Known(-1, self.starts[o], self.starts[o], frozenset(), False)
+                                     for o in self.ledger.roster if o != j}
+            self.halted = halted
+            self.ledger.begin(k, self.arrivals.get(k, {}), halted, rejoined)
+            yield k
+
+    def why_not(self, i: int, c: Cell) -> str:
+        return self.ledger.why_not(i, c) if i in self.ledger.mem else "not in the roster"
+
+    def known_cells(self, i: int) -> set[Cell]:
+        """Robot i's last known cells of the others: under strict only of the packets of k-1 held."""
+        led = self.ledger
+        if i not in led.mem:
+            return set()
+        if self.completeness == STRICT:
+            return {tuple(kn.cell) for j, kn in led.mem[i].items()
+                    if led.copies[i].get(j) == 1 and kn.tick == led.tick - 1}
+        return {tuple(kn.cell) for kn in led.mem[i].values()}
+
+
+_MR = re.compile(r"MR(\d+)")
+
+
+def _ledger_findings(k: int, i: int, c: Cell, why: str, completeness: str, view: str) -> list[Finding]:
+    if not why:
+        return []
+    m = _MR.search(why)
+    other = (int(m.group(1)),) if m else ()
+    if why.startswith("incomplete"):
+        return [Finding(k, INCOMPLETE, (i,), (c,), view, why)]
+    if why.startswith("blocked"):
+        if completeness == STRICT:
+            return []  # strict: every packet of k-1 is in force (check 5 below)
+        return [Finding(k, BLOCKED, (i, *other), (c,), view, why)]
+    return [Finding(k, REACH_SET, (i, *other), (c,), view, why)]
+
+
 def check_transition(rec: Recording, k: int, before: dict[int, Cell], after: dict[int, Cell],
-                     view: str) -> tuple[list[Finding], int]:
-    """Checks 1-5 for tick k; returns the findings and the number of translations."""
+                     view: str, know: Knowledge) -> tuple[list[Finding], int]:
+    """Checks 1-7 for tick k (``know`` begun at tick k); returns the findings and the translations."""
     out = _occupancy(k, after, view)
-    roster = set(rec.roster)
     movers = sorted(i for i in after if i in before and after[i] != before[i])
     for a in movers:
         for b in movers:
             if a < b and after[a] == before[b] and after[b] == before[a]:
                 out.append(Finding(k, KINDS[1], (a, b), (before[a], before[b]), view))
     prev = rec.packets.get(k - 1, {})
+    strict = know.completeness == STRICT
     for i in movers:
-        d = rec.decisions.get(k, {}).get(i)
-        missing = sorted(roster - {i} - set(d.inbox)) if d is not None else sorted(roster - {i})
-        if missing:
-            why = "no decision recorded" if d is None else f"no packet from {', '.join(f'MR{j}' for j in missing)}"
-            out.append(Finding(k, KINDS[2], (i,), (after[i],), view, why))
+        c = after[i]
+        out.extend(_ledger_findings(k, i, c, know.why_not(i, c), know.completeness, view))
         mine = prev.get(i)
-        if mine is None or tuple(mine[0].next_cell) != after[i]:
+        if mine is None or tuple(mine[0].next_cell) != c:
             why = (f"no packet of tick {k - 1}" if mine is None
                    else f"announced ({mine[0].next_cell[0]}, {mine[0].next_cell[1]})")
-            out.append(Finding(k, KINDS[3], (i,), (after[i],), view, why))
+            out.append(Finding(k, UNANNOUNCED, (i,), (c,), view, why))
         for j, (p, _) in sorted(prev.items()):
-            if j != i and after[i] in {tuple(c) for c in p.blocked}:
-                out.append(Finding(k, KINDS[4], (i, j), (after[i],), view, f"blocked by MR{j}"))
+            if j == i:
+                continue
+            if strict and c in {tuple(b) for b in p.blocked}:
+                out.append(Finding(k, BLOCKED, (i, j), (c,), view, f"blocked by MR{j}"))
+            if tuple(p.next_cell) == c and before.get(j) != c:
+                out.append(Finding(k, ANNOUNCED_BY_OTHER, (i, j), (c,), view,
+                                   f"MR{j} announced it at tick {k - 1}"))
     return out, len(movers)
 
 
+def check_announcements(rec: Recording, k: int, know: Knowledge) -> tuple[list[Finding], int]:
+    """Check 8 on the packets of tick k (``know`` begun at tick k)."""
+    out, n = [], 0
+    for i, (p, _) in sorted(rec.packets.get(k, {}).items()):
+        n += 1
+        nxt = tuple(p.next_cell)
+        if nxt == tuple(p.cell):
+            continue
+        if nxt in know.known_cells(i):
+            owners = sorted(j for j, kn in know.ledger.mem.get(i, {}).items() if tuple(kn.cell) == nxt)
+            out.append(Finding(k, ANNOUNCED_OTHERS_CELL, (i, *owners), (nxt,), PACKETS_VIEW,
+                               "the last known cell of " + ", ".join(f"MR{j}" for j in owners)))
+    return out, n
+
+
 def check_poses(rec: Recording, report: Report) -> None:
-    """Checks 6 and 7 on every ``world/poses`` message."""
+    """Checks 9 and 10 on every ``world/poses`` message."""
     g, grid, limit = rec.grid.g, rec.grid, 2 * rec.r_d
     for k, msg in sorted(rec.poses.items()):
         rows = [(int(r[0]), float(r[1]), float(r[2]), float(r[3]), (int(r[4]), int(r[5])), int(r[6]))
@@ -153,26 +290,36 @@ def check_poses(rec: Recording, report: Report) -> None:
 
 def verify(rec: Recording) -> Report:
     """Every invariant over the whole recording; the report lists every finding."""
-    report = Report(robots=len(rec.roster))
+    know = Knowledge(rec)
+    report = Report(robots=len(rec.roster), completeness=know.completeness,
+                    knowledge=FROM_DELIVERIES if rec.has_deliveries else FROM_DECISIONS)
     ticks = rec.ticks
     report.ticks = len(ticks)
     final = {i: c for i, (c, _) in rec.final_cells().items()}
+    last_decision = max(rec.decisions, default=None)
     views = (("robot/*/decision", rec.decision_cells, True), ("world/poses", rec.pose_cells, False))
-    for view, cells_at, use_final in views:
-        first = True
-        for k in ticks:
+    first = {view: True for view, _, _ in views}
+    tickset = set(ticks)
+    last = max([*ticks, *rec.packets], default=-1)
+    for k in know.ticks(min([*ticks, *rec.packets], default=0), last):
+        found, n = check_announcements(rec, k, know)
+        report.findings.extend(found)
+        report.packets_checked += n
+        if k not in tickset:
+            continue
+        for view, cells_at, use_final in views:
             before = cells_at(k)
             if not before:
                 continue
-            if first:
+            if first[view]:
                 report.findings.extend(_occupancy(k, before, view))
-                first = False
+                first[view] = False
             after = cells_at(k + 1)
-            if not after and use_final and k == max(rec.decisions, default=None):
+            if not after and use_final and k == last_decision:
                 after = {i: final[i] for i in before if i in final}
             if not after:
                 continue
-            found, moved = check_transition(rec, k, before, after, view)
+            found, moved = check_transition(rec, k, before, after, view, know)
             report.findings.extend(found)
             report.transitions += 1
             if use_final:
@@ -190,7 +337,9 @@ def format_report(rec: Recording, report: Report) -> str:
         if len(report.findings) > 1:
             lines.append(f"  {len(report.findings)} findings in all")
     lines.append(f"  {report.ticks} ticks, {report.robots} robots, {report.transitions} transitions checked, "
-                 f"{report.translations} translations")
+                 f"{report.translations} translations, {report.packets_checked} packets checked")
+    rule = report.completeness + ("" if "completeness" in rec.meta else " (not recorded: read as strict)")
+    lines.append(f"  completeness rule {rule}; knowledge rebuilt from {report.knowledge}")
     if report.poses_checked:
         md = f"{report.min_distance:.4f} m" if report.min_distance is not None else "n/a"
         lines.append(f"  {report.poses_checked} poses checked ({'physical' if report.physical_poses else 'cell centres'})"
@@ -209,6 +358,9 @@ def report_json(rec: Recording, report: Report) -> dict:
             "transitions": report.transitions, "translations": report.translations,
             "poses_checked": report.poses_checked, "physical_poses": report.physical_poses,
             "min_distance_m": report.min_distance, "violations": len(report.findings),
+            "completeness": report.completeness, "knowledge": report.knowledge,
+            "packets_checked": report.packets_checked,
+            "kinds": sorted({f.kind for f in report.findings}),
             "first": None if f is None else {"tick": f.tick, "kind": f.kind, "robots": list(f.robots),
                                              "cells": [list(c) for c in f.cells], "view": f.view,
                                              "detail": f.detail, "text": str(f)}}

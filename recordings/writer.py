@@ -3,8 +3,8 @@
 One channel per key pattern (``fleet.keys``), message encoding ``msgpack``, the payload exactly as
 it was sent on the wire.  ``log_time`` is the receive time for live recordings; the in-process
 simulation has no clock and logs tick ``k`` at ``k * TICK_NS`` so same-seed runs give identical
-files.  Metadata record ``run`` holds scenario, seed, shield, loss model, package versions and
-the command line; the scenario source is attached as ``scenario.toml``.
+files.  Metadata record ``run`` holds scenario, seed, shield, completeness rule, loss model, map and its
+metres-to-cell origin, starts and targets, package versions and the command line; the scenario source is attached as ``scenario.toml``.
 
 Next to the raw channels the writer adds the JSON ``foxglove/*`` channels derived from them
 (:mod:`recordings.foxglove`), so one file serves the project's tools and Foxglove alike.  For live
@@ -28,6 +28,7 @@ from mcap.writer import CompressionType, Writer
 from fleet import keys
 from fleet.errors import UserError
 from recordings import foxglove
+from robot_agent.memory import COMPLETENESS, REACH
 
 TICK_NS = 1_000_000_000
 ENCODING = "msgpack"
@@ -144,11 +145,19 @@ def robot_params(sc, shield: str) -> dict[str, Any]:
     return {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name in ROBOT_PARAMS}
 
 
-def run_metadata(sc, shield: str, seed: int, network, source: str, **extra: Any) -> dict[str, Any]:
-    """The ``run`` metadata record (see docs/recording.md); ``extra`` adds or overrides keys."""
+def run_metadata(sc, shield: str, seed: int, network, source: str, completeness: str = REACH,
+                 **extra: Any) -> dict[str, Any]:
+    """The ``run`` metadata record (see docs/recording.md); ``extra`` adds or overrides keys.
+
+    ``completeness`` is the rule the robots translate by (docs/semantics.md 3, 3a); ``origin`` the
+    cell at metres (0, 0), so that a reader maps recorded poses to cells exactly as the run did.
+    """
+    if completeness not in COMPLETENESS:
+        raise UserError("--completeness", f"expected one of {', '.join(COMPLETENESS)}, got {completeness!r}")
     meta = {"scenario": sc.name, "robots": list(sc.roster), "seed": seed, "shield": shield,
+            "completeness": completeness,
             "loss_model": network.describe(), "grid": sc.g, "robot_radius": sc.r_d,
-            "position_error": sc.e, "map_rows": sc.grid.rows(),
+            "position_error": sc.e, "map_rows": sc.grid.rows(), "origin": list(sc.grid.origin),
             "targets": {str(r.robot_id): [list(r.target), r.target_heading] for r in sc.robots},
             "starts": {str(r.robot_id): [list(r.start), r.heading] for r in sc.robots},
             "robot_params": robot_params(sc, shield), "format_version": FORMAT_VERSION,
@@ -159,8 +168,11 @@ def run_metadata(sc, shield: str, seed: int, network, source: str, **extra: Any)
     return meta
 
 
-def open_recorder(path: str, sc, args, shield: str, seed: int, network, source: str) -> McapRecorder:
-    return McapRecorder(path, run_metadata(sc, shield, seed, network, source), sc.source)
+def open_recorder(path: str, sc, args, shield: str, seed: int, network, source: str,
+                  completeness: str | None = None) -> McapRecorder:
+    """The recorder of ``fleet sim --record``; the completeness rule is ``args.completeness``."""
+    rule = completeness or getattr(args, "completeness", None) or REACH
+    return McapRecorder(path, run_metadata(sc, shield, seed, network, source, completeness=rule), sc.source)
 
 
 def default_path(scenario: str, directory: str | Path = "recordings") -> Path:

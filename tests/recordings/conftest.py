@@ -83,6 +83,7 @@ class Tiny:
     blocked: dict[tuple[int, int], tuple[tuple[int, int], ...]] = field(default_factory=dict)
     missing: dict[tuple[int, int], set[int]] = field(default_factory=dict)           # inbox gaps
     pose: dict[tuple[int, int], tuple[float, float, float]] = field(default_factory=dict)
+    deliveries: bool = True   # write relay/delivery rows (a lost row for every inbox gap)
 
     @property
     def roster(self) -> list[int]:
@@ -129,6 +130,11 @@ class Tiny:
                 p = Packet(sender=i, tick=k, seq=k + 1, cell=nxt, heading=self.heading(i), next_cell=announce,
                            blocked=self.blocked.get((k, i), ()))
                 w.write(keys.PACKET, encode_packet(p), t)
+            if self.deliveries:  # the fate of every packet of tick k: lost where tick k+1's inbox lacks it
+                links = tuple((i, j, 0 if i in self.missing.get((k + 1, j), set()) else 1,
+                               "loss" if i in self.missing.get((k + 1, j), set()) else "", 0)
+                              for i in roster for j in roster if j != i)
+                w.write(keys.DELIVERY, protocol.encode(protocol.Delivery(k, links)), t)
         w.close()
         return path
 

@@ -44,7 +44,8 @@ def test_swap(tmp_path, tiny):
     first, report = _first(t.write(tmp_path / "swap.mcap"))
     assert (first.tick, first.kind, first.robots) == (2, "swap", (1, 2))
     assert set(first.cells) == {(1, 1), (2, 1)}
-    assert {f.kind for f in report.findings} == {"swap"}
+    # MR1 enters MR2's cell: also inside MR2's rebuilt reach set (its cell and announced next cell)
+    assert {f.kind for f in report.findings} == {"swap", "entered a cell in another robot's reach set"}
 
 
 def test_translation_with_an_incomplete_inbox(tmp_path, tiny):
