@@ -57,6 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--worlds", default=",".join(WORLDS), help="kinematic,physics")
     p.add_argument("--repeat", type=int, default=3, help="runs per cell (the median is reported)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--completeness", choices=("reach", "strict"), default="reach",
+                   help="the completeness rule of every run (default reach, docs/semantics.md 3a)")
     p.add_argument("--maps-dir",
                    help="directory of the MAPF benchmark maps (default: the maps shipped in the package)")
     p.add_argument("--out", metavar="FILE.md", help="also write the Markdown table to FILE.md")
@@ -97,7 +99,8 @@ def sim_row(args: list[str], seed: int) -> dict:
     sim_mod.step = timed
     try:
         t0 = time.perf_counter()
-        res = sim_mod.FleetSim(sc, a.shield, network_from_args(a, sc), a.seed, sink=sink).run(
+        res = sim_mod.FleetSim(sc, a.shield, network_from_args(a, sc, deadline_s=1.0), a.seed, sink=sink,
+                               completeness=a.completeness).run(
             sim_mod.default_max_ticks(sc), on_tick=on_tick)
         wall = time.perf_counter() - t0
     finally:
@@ -189,7 +192,7 @@ def cmd_bench_runtime(args: argparse.Namespace) -> int:
         raise UserError("--repeat", "must be at least 1")
     rows = []
     for n in sizes:
-        sargs = scenario_args(n, args.maps_dir)
+        sargs = [*scenario_args(n, args.maps_dir), "--completeness", args.completeness]
         sims = [sim_row(sargs, args.seed) for _ in range(args.repeat)]
         sim = _median(sims)
         for w in worlds:

@@ -1,7 +1,9 @@
 """``fleet router|world|relay|robot``: start one fleet component alone (e.g. on another machine).
 
 Each subcommand takes exactly the options of its module's ``python -m`` form
-(:mod:`fleet.router`, :mod:`world_sim.process`, :mod:`netem.relay`, :mod:`robot_agent.process`).
+(:mod:`fleet.router`, :mod:`world_sim.process`, :mod:`netem.relay`, :mod:`robot_agent.process`);
+the world, relay and robots share the scenario options, ``--completeness`` included, and must be
+given the same values.
 """
 from __future__ import annotations
 

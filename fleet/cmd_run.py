@@ -1,7 +1,7 @@
 """``fleet run`` (also plain ``fleet``): run a fleet as separate processes over Zenoh.
 
-It validates the options (the same scenario, shield, loss, seed, ``--json`` and ``--max-ticks``
-as ``fleet sim``), starts a Zenoh router on ``tcp/127.0.0.1:<free port>`` (never 7447; or uses
+It validates the options (the same scenario, shield, completeness, loss, seed, ``--json`` and
+``--max-ticks`` as ``fleet sim``), starts a Zenoh router on ``tcp/127.0.0.1:<free port>`` (never 7447; or uses
 ``--connect``), then the world, the relay and one process per robot (and the recorder with
 ``--record``), waits until each is live (liveliness tokens ``alive/<name>``; a component that does
 not come up is named), shows a progress bar, and ends when the world ends the run: every robot
@@ -90,7 +90,7 @@ def scenario_argv(args: argparse.Namespace) -> list[str]:
         out += ["--scen", args.scen]
     if args.robots is not None:
         out += ["--robots", str(args.robots)]
-    out += ["--shield", args.shield, "--seed", str(args.seed)]
+    out += ["--shield", args.shield, "--completeness", args.completeness, "--seed", str(args.seed)]
     if args.max_ticks is not None:
         out += ["--max-ticks", str(args.max_ticks)]
     return out

@@ -9,11 +9,17 @@ survivors on ``robot/J/delivered``.
 
 Lock-step (default): when tick k's packet (or withheld notice) of every robot is in, the relay
 sends each receiver one ``Inbox(k, final=True)`` holding all its surviving copies, then publishes
-``Delivery(k)``.  The final inbox tells the robot its inbox is complete (same key and publisher,
-so nothing of tick k can trail it); ``Delivery(k)`` tells the world tick k+1 may start.
+``Delivery(k)`` with one row ``(sender, receiver, copies, reason, late)`` per directed link.  The
+final inbox tells the robot its inbox is complete (same key and publisher, so nothing of tick k
+can trail it); ``Delivery(k)`` tells the world tick k+1 may start.  A packet delayed past the
+tick deadline (``--tick-s``) is ``late``: under ``--completeness strict`` it is lost; under
+``reach`` (the default) the network keeps it (``LossNetwork.keep_late``) and its copies arrive
+at tick ``k + 1 + late``: they are queued and sent in the final ``Inbox(k + late)``, ahead of that
+tick's own packets, exactly as ``fleet sim`` delivers them.
 
 Realtime (``--realtime``): each surviving copy is delivered on its own after its delay; a packet
-delayed past the tick (``--tick-s``) is lost; ``Delivery(k)`` goes out when ``Tick(k+1)`` arrives,
+delayed past the tick is lost under ``strict`` and simply arrives later under ``reach`` (the
+robot's memory uses it at its next step); ``Delivery(k)`` goes out when ``Tick(k+1)`` arrives,
 listing the packets that never came as ``missing``.
 
 Loss settings change live (``fleet netem set``: a ``NetemSet`` query or put on ``netem/set``);
@@ -37,6 +43,7 @@ from fleet.component import (Bus, StopFlag, add_connection_args, die_with_parent
 from fleet.errors import UserError
 from fleet.options import add_scenario_args, network_from_args, scenario_from_args
 from netem.loss import LossNetwork
+from robot_agent.memory import REACH
 from netem.settings import NetemSettings, SettingsError
 from robot_agent.packet import PacketError, decode_packet
 
@@ -54,7 +61,8 @@ class Relay:
         self.settings = NetemSettings(net, self.roster)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.got: dict[int, dict[int, bytes | None]] = {}
-        self.rows: dict[int, list[tuple[int, int, int, str]]] = {}
+        self.rows: dict[int, list[tuple[int, int, int, str, int]]] = {}
+        self.late: dict[int, dict[int, list[bytes]]] = {}  # lock-step: arrival tick -> receiver -> copies
         self.expect: dict[int, int] = {i: 0 for i in self.roster}  # next tick per sender
         self.tick = 0                 # lock-step: next tick to deliver; realtime: world's tick
         self.first = True
@@ -193,6 +201,10 @@ class Relay:
         out: dict[int, list[bytes]] = {j: [] for j in self.roster}
         rows = []
         decide = self.net.decide
+        late = self.late
+        due = late.pop(k + 1, {})  # earlier ticks' late copies arrive first, as in fleet sim
+        for j, pk in due.items():
+            out[j].extend(pk)
         for i in self.roster:
             b = got[i]
             for j in self.roster:
@@ -200,14 +212,17 @@ class Relay:
                     continue
                 d = decide(i, j)
                 if b is None:
-                    rows.append((i, j, 0, "withheld"))
+                    rows.append((i, j, 0, "withheld", 0))
                     continue
-                rows.append((i, j, d.copies, d.reason))
-                if d.copies:
-                    out[j].extend([b] * d.copies)
-                    self.forwarded += d.copies
-                else:
+                rows.append((i, j, d.copies, d.reason, d.late))
+                if not d.copies:
                     self.dropped += 1
+                elif d.late:
+                    late.setdefault(k + 1 + d.late, {}).setdefault(j, []).extend([b] * d.copies)
+                else:
+                    out[j].extend([b] * d.copies)
+        for pk in out.values():
+            self.forwarded += len(pk)
         for j, pk in out.items():
             self.bus.put(self.k_delivered[j], protocol.encode(protocol.Inbox(k, j, tuple(pk), True)))
         self.bus.put(keys.DELIVERY, protocol.encode(protocol.Delivery(k, tuple(rows))))
@@ -217,7 +232,7 @@ class Relay:
         for t in sorted(t for t in self.rows if t < tick):
             rows = self.rows.pop(t)
             seen = {r[0] for r in rows}
-            rows += [(i, j, 0, "missing") for i in self.roster if i not in seen
+            rows += [(i, j, 0, "missing", 0) for i in self.roster if i not in seen
                      for j in self.roster if j != i]
             self.dropped += sum(1 for r in rows if r[2] == 0 and r[3] != "withheld")
             self.bus.put(keys.DELIVERY, protocol.encode(protocol.Delivery(t, tuple(rows))))
@@ -237,9 +252,9 @@ class Relay:
                 continue
             d = self.net.decide(sender, j)
             if payload is None:
-                rows.append((sender, j, 0, "withheld"))
+                rows.append((sender, j, 0, "withheld", 0))
                 continue
-            rows.append((sender, j, d.copies, d.reason))
+            rows.append((sender, j, d.copies, d.reason, d.late))
             if d.copies:
                 self.seq += 1
                 heapq.heappush(self.timers, (now + d.delay_s, self.seq, j, tick, (payload,) * d.copies))
@@ -267,6 +282,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--tick-s", "must be positive")
     sc = scenario_from_args(args)
     net = network_from_args(args, sc, deadline_s=args.tick_s)
+    net.keep_late = args.completeness == REACH
     stop = StopFlag().install()
     bus = open_bus(args, "relay")
     try:

@@ -6,13 +6,17 @@ options, so it knows the roster, the map and its own start and target without a 
 
 Each tick k:
 
-1. receive: the packets the relay delivered for tick k-1 (``robot/I/delivered``).  Lock-step: the
-   robot waits for the relay's ``final`` inbox message of tick k-1, which comes after every
-   packet on the same key, so FIFO order makes the inbox complete, and for the world's
-   ``Tick(k)`` (the world starts tick k once the relay reported ``Delivery(k-1)``).  Realtime:
-   whatever arrived before the world's ``Tick(k)``; anything later is stale for the next tick.  Late, duplicated,
-   stale, malformed and unknown-sender packets are rejected by
-   :func:`robot_agent.packet.assemble_inbox`, counted and logged, never fatal;
+1. receive: every packet the relay delivered since the robot's last step (``robot/I/delivered``).
+   Lock-step: the robot waits for the relay's ``final`` inbox message of tick k-1, which comes
+   after every packet on the same key, so FIFO order makes the inbox complete, and for the
+   world's ``Tick(k)`` (the world starts tick k once the relay reported ``Delivery(k-1)``).
+   Realtime: whatever arrived before the world's ``Tick(k)``; anything later waits for the next
+   step.  The raw list goes to :func:`robot_agent.step.step` under either completeness rule
+   (``--completeness``): under ``reach`` (docs/semantics.md 3a) every packet of a tick <= k-1,
+   late ones included, updates the robot's memory, and the ``Tick(k)``'s halted and rejoined
+   robots are its ``news`` (3b); under ``strict`` the core assembles the inbox of tick k-1.
+   Rejected packets (malformed, unknown sender, future/stale, duplicated, conflicting) are
+   counted and summarised in the log at most once a second, never fatal;
 2-4. :func:`robot_agent.step.step` with the pose the world reported (``world/poses`` of tick k),
    then ``Decision`` and ``Command`` to the world;
 5. when the world reports the pose after tick k's motion (``Poses(k+1)``) and it is the state the
@@ -31,6 +35,8 @@ import hashlib
 import logging
 import queue
 import sys
+import time
+from collections import Counter
 from dataclasses import replace
 
 from fleet import keys, protocol
@@ -40,24 +46,59 @@ from fleet.errors import UserError
 from fleet.options import add_scenario_args, scenario_from_args
 from fleet.sim import decision_message, robot_configs
 from robot_agent.abstraction import State
-from robot_agent.packet import PacketError, assemble_inbox, decode_packet, encode_packet
+from robot_agent.memory import NO_NEWS, TickNews
+from robot_agent.packet import Packet, PacketError, decode_packet, encode_packet
 from robot_agent.rng import tick_rng
 from robot_agent.step import ALPHA, RobotConfig, RobotState, StepResult, step
 
 log = logging.getLogger("robot")
 POLL_S = 0.2  # how often a waiting loop looks at the stop flag
+REJECT_LOG_S = 1.0  # at most one summary line of rejected packets per this many seconds
 
 
-def state_digest(state: RobotState, pending: list[bytes]) -> int:
-    """A stable 63-bit digest of the state (tick counters removed) and the pending packets."""
+def state_digest(state: RobotState, pending: list[bytes], k: int | None = None) -> int:
+    """A stable 63-bit digest of the state and the pending packets at the start of tick ``k``.
+
+    Absolute ticks are removed as ``fleet sim``'s joint key removes them: the state's counters
+    are zeroed and every packet's tick (in the reach memory and pending) becomes its age
+    ``k - tick``, so a repeated digest means a repeated state.
+    """
+    k = state.tick if k is None else k
+
+    def canon(p: Packet) -> Packet:
+        return replace(p, tick=k - p.tick, seq=0)
+
     pk: list[object] = []
     for b in pending:
         try:
-            pk.append(replace(decode_packet(b), tick=0, seq=0))
+            pk.append(canon(decode_packet(b)))
         except PacketError:
             pk.append(b)
-    text = repr((replace(state, tick=0, seq=0), tuple(pk)))
+    st = replace(state, tick=0, seq=0, memory=tuple((j, canon(p)) for j, p in state.memory))
+    text = repr((st, tuple(pk)))
     return int.from_bytes(hashlib.blake2b(text.encode(), digest_size=8).digest(), "big") >> 1
+
+
+def decode_items(raw: list[bytes]) -> tuple[list[Packet | bytes], list[Packet]]:
+    """(what step() receives: each packet decoded, undecodable bytes kept in place for the core
+    to reject, the decoded packets alone for the Decision record)."""
+    items: list[Packet | bytes] = []
+    packets: list[Packet] = []
+    for b in raw:
+        try:
+            p = decode_packet(b)
+        except PacketError:
+            items.append(b)
+            continue
+        items.append(p)
+        packets.append(p)
+    return items, packets
+
+
+def tick_news(msg: protocol.Tick) -> TickNews:
+    """``Tick(k)``'s halted and rejoined robots as the core's :class:`TickNews` (section 3b)."""
+    return TickNews(tuple((int(r), int(kh)) for r, kh in msg.halted),
+                    tuple((int(r), int(kr), (int(x), int(y))) for r, kr, x, y in msg.rejoined))
 
 
 class RobotProcess:
@@ -72,10 +113,13 @@ class RobotProcess:
         self.sensed: dict[int, State] = {}
         self.finals: set[int] = set()
         self.pending: list[bytes] = []
+        self.news: dict[int, TickNews] = {}
         self.latest_tick = -1
         self.next_tick = 0
         self.awaiting: tuple[int, StepResult] | None = None
         self.rejected = 0
+        self.reject_reasons: Counter[str] = Counter()  # since the last summary line
+        self.reject_logged = -float("inf")
         self.withheld = 0
         self.stopped = False
         me = self.me
@@ -114,10 +158,12 @@ class RobotProcess:
             if msg.final:
                 self.finals.add(msg.tick)
                 if self.cfg.shield == ALPHA and not self.realtime:
-                    d = state_digest(self.state, self.pending)
+                    d = state_digest(self.state, self.pending, msg.tick + 1)
                     self.bus.put(self.k_digest, protocol.encode(protocol.Digest(msg.tick + 1, self.me, d)))
         elif kind == "tick" and isinstance(msg, protocol.Tick):
             self.latest_tick = max(self.latest_tick, msg.tick)
+            if msg.halted or msg.rejoined:
+                self.news[msg.tick] = tick_news(msg)
         elif kind == "control" and isinstance(msg, protocol.Control):
             if msg.command == "stop":
                 self.stopped = True
@@ -131,6 +177,7 @@ class RobotProcess:
                 continue
             self._on(kind, data)
             self._advance()
+        self._log_rejections(force=True)
         log.info("robot %d: stopped at tick %d (%d packets rejected, %d withheld)", self.me,
                  self.next_tick, self.rejected, self.withheld)
         return 0
@@ -158,21 +205,37 @@ class RobotProcess:
 
     def _step(self, k: int, sensed: State) -> None:
         cfg = self.cfg
-        inbox = assemble_inbox(self.me, k, cfg.roster, self.pending)
+        items, packets = decode_items(self.pending)
         self.pending = []
         self.finals.discard(k - 1)
-        for sender, why in inbox.rejected:
-            self.rejected += 1
-            log.info("robot %d tick %d: rejected packet from %s: %s", self.me, k, sender, why)
         # skipped ticks (realtime): no packet of tick k-1 went out, so nothing is announced for k
         st = self.state if self.state.tick == k else replace(self.state, tick=k, announced=None)
-        res = step(cfg, st, inbox.packets, sensed, tick_rng(self.seed, self.me, k))
-        self.bus.put(self.k_decision, protocol.encode(
-            decision_message(k, self.me, sensed, res, inbox.packets, len(inbox.rejected))))
+        news = self.news.pop(k, NO_NEWS)
+        res = step(cfg, st, items, sensed, tick_rng(self.seed, self.me, k), news)
+        if res.rejected:
+            self.rejected += len(res.rejected)
+            self.reject_reasons.update(why.split(":", 1)[0] for _, why in res.rejected)
+            self._log_rejections()
+        self.bus.put(self.k_decision, protocol.encode(decision_message(k, self.me, sensed, res, packets)))
         self.bus.put(self.k_cmd, protocol.encode(protocol.Command(k, self.me, int(res.applied))))
         self.awaiting = (k, res)
         for t in [t for t in self.sensed if t < k]:
             del self.sensed[t]
+        for t in [t for t in self.news if t < k]:
+            del self.news[t]
+
+    def _log_rejections(self, force: bool = False) -> None:
+        """One summary line of the packets rejected since the last one, at most once a second."""
+        if not self.reject_reasons:
+            return
+        now = time.monotonic()
+        if not force and now - self.reject_logged < REJECT_LOG_S:
+            return
+        self.reject_logged = now
+        what = ", ".join(f"{why} {n}" for why, n in sorted(self.reject_reasons.items()))
+        log.info("robot %d: %d packets rejected (%s); %d in all", self.me,
+                 sum(self.reject_reasons.values()), what, self.rejected)
+        self.reject_reasons.clear()
 
     def _announce(self, k: int, res: StepResult, end: State) -> None:
         """Step 5: broadcast the packet only when the world carried out the predicted motion."""
@@ -203,7 +266,7 @@ def run(args: argparse.Namespace) -> int:
     if args.id not in sc.roster:
         raise UserError("--id", f"{args.id} is not a robot of {sc.name} (robots {list(sc.roster)})")
     spec = next(r for r in sc.robots if r.robot_id == args.id)
-    cfg = robot_configs(sc, args.shield)[args.id]
+    cfg = robot_configs(sc, args.shield, args.completeness)[args.id]
     cfg.controller  # build the D table before going live
     stop = StopFlag().install()
     bus = open_bus(args, f"robot-{args.id}")

@@ -11,13 +11,18 @@ then runs ticks:
   poses at once as ``Poses(k+1)``, so the robots can confirm their motion and announce;
 * check the tick with :func:`fleet.monitor.check_tick` (docs/semantics.md section 3 invariants) and the
   physical checks of the world (centre distance >= 2 r_d, contacts, relation R); every violation
-  is an ``Event``;
+  is an ``Event``.  Whether a translation was allowed is judged by :class:`fleet.ledger.Ledger`,
+  the independent reference of the completeness rule (``--completeness reach|strict``): it
+  rebuilds every robot's knowledge from the packets (``robot/*/packet``) and their per-link fates
+  in the relay's ``Delivery`` rows (a late copy arrives at tick ``k + 1 + late``), never from
+  what the robot says it received.  In realtime, where ``Delivery(k-1)`` may not be in when tick
+  k is executed, the robot's own report is trusted for that tick;
 * lock-step: wait for the relay's ``Delivery(k)`` before tick k+1 starts, so a run is
   reproducible from its seed; realtime: wait for the wall clock.
 
 The run ends as ``fleet sim`` ends it (every robot arrived; a repeated joint state under shield
 alpha and deterministic loss, from the robots' ``Digest`` messages; ``--max-ticks``), or on
-``Control(stop)``; the world then publishes ``Summary`` and ``Control(stop)`` and exits with the
+``Control(stop)``; the end-of-run verdict (deadlock or stalled) is :func:`fleet.sim.end_verdict`'s; the world then publishes ``Summary`` and ``Control(stop)`` and exits with the
 ``fleet sim`` status (0 all arrived, 1 not all arrived, 3 an invariant was violated).
 """
 from __future__ import annotations
@@ -36,14 +41,16 @@ from fleet.cmd_sim import print_summary
 from fleet.component import (Bus, StopFlag, add_connection_args, die_with_parent, open_bus,
                              run_component, setup_logging)
 from fleet.errors import UserError
+from fleet.ledger import Ledger
 from fleet.monitor import Violation, check_tick
 from fleet.options import add_scenario_args, scenario_from_args
 from fleet.scenario import Scenario
-from fleet.sim import STUCK_TICKS, SimResult, default_max_ticks, robot_configs
+from fleet.sim import SimResult, default_max_ticks, end_verdict, robot_configs
 from netem.settings import deterministic
 from robot_agent.abstraction import Input, State
-from robot_agent.packet import Packet
-from robot_agent.step import ALPHA
+from robot_agent.memory import REACH, STRICT
+from robot_agent.packet import Packet, PacketError, decode_packet
+from robot_agent.step import ALPHA, BETA
 from world_sim.model import World, WorldTickReport, make_world
 
 log = logging.getLogger("world")
@@ -68,12 +75,14 @@ class WorldProcess:
 
     def __init__(self, bus: Bus, sc: Scenario, shield: str, world: World, kind: str, seed: int,
                  realtime: bool, tick_s: float, max_ticks: int, wait_for: tuple[str, ...],
-                 stop: StopFlag, ready_timeout: float, stall_timeout: float) -> None:
+                 stop: StopFlag, ready_timeout: float, stall_timeout: float,
+                 completeness: str = REACH) -> None:
         self.bus, self.sc, self.shield, self.world, self.kind = bus, sc, shield, world, kind
         self.realtime, self.tick_s, self.max_ticks, self.stop = realtime, tick_s, max_ticks, stop
         self.ready_timeout, self.stall_timeout = ready_timeout, stall_timeout
+        self.completeness = completeness
         self.roster = sc.roster
-        self.cfgs = robot_configs(sc, shield)
+        self.cfgs = robot_configs(sc, shield, completeness)
         self.required = tuple(f"robot-{i}" for i in self.roster) + ("relay",) + tuple(wait_for)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.alive: set[str] = set()
@@ -81,12 +90,21 @@ class WorldProcess:
         self.decisions: dict[int, dict[int, protocol.Decision]] = {}
         self.digests: dict[int, dict[int, int]] = {}
         self.delivered: set[int] = set()
-        self.links: dict[int, dict[tuple[int, int], int]] = {}  # tick -> (sender, receiver) -> copies
+        # the reference of what every robot knew (docs/semantics.md 3a/3b), fed per tick
+        self.ledger = Ledger(sc.grid, self.roster, {r.robot_id: r.start for r in sc.robots},
+                             completeness, shield == BETA)
+        self.packets: dict[tuple[int, int], Packet] = {}   # (sender, tick) -> its step-5 packet
+        self.malformed: set[int] = set()                    # senders of an undecodable packet
+        self.unresolved: list[protocol.Delivery] = []       # waiting for a packet's contents
+        self.arrivals: dict[int, dict[int, list[Packet]]] = {}  # tick -> receiver -> copies
+        self.ledger_next = 0                                # the next tick the ledger begins
+        self.halted: dict[int, int] = {}                    # robot -> k_h (halting: a later issue)
+        self.rejoined: dict[int, tuple[tuple[int, int, tuple[int, int]], ...]] = {}  # tick -> rows
         self.settings: dict | None = None
         self.det = False
         self.seen: set[tuple[int, ...]] = set()
         self.stopped = ""
-        res = self.result = SimResult(sc.name, len(sc.robots), shield, 0.0, seed,
+        res = self.result = SimResult(sc.name, len(sc.robots), shield, 0.0, seed, completeness,
                                       arrival_tick={i: None for i in self.roster},
                                       paths={r.robot_id: [r.start] for r in sc.robots})
         res.arrived = [False] * len(self.roster)
@@ -108,6 +126,8 @@ class WorldProcess:
         if shield == ALPHA:
             bus.subscribe(keys.DIGEST, lambda k, b: put(("digest", b)))
         bus.subscribe(keys.DELIVERY, lambda k, b: put(("delivery", b)))
+        n = len("robot/")
+        bus.subscribe(keys.PACKET, lambda k, b: put(("packet", (k[n:k.find("/", n)], b))))
         bus.subscribe(keys.NETEM_STATE, lambda k, b: put(("netem", b)))
         bus.subscribe(keys.CONTROL, lambda k, b: put(("control", b)))
         bus.watch_alive(lambda name, up: put(("alive", (name, up))))
@@ -129,6 +149,9 @@ class WorldProcess:
                 if name in self.required and self._started and not self.end and name not in self.gone:
                     self.gone[name] = time.monotonic()  # a stop message may be just behind it
             return True
+        if kind == "packet":
+            self._on_packet(*data)
+            return True
         try:
             msg = protocol.decode(data)
         except protocol.MessageError as exc:
@@ -143,35 +166,90 @@ class WorldProcess:
         elif kind == "digest" and isinstance(msg, protocol.Digest):
             self.digests.setdefault(msg.tick, {})[msg.robot] = msg.digest
         elif kind == "delivery" and isinstance(msg, protocol.Delivery):
-            self._count_delivery(msg)
+            self.unresolved.append(msg)
+            self._resolve()
         elif kind == "netem" and isinstance(msg, protocol.NetemState):
             self._on_netem(msg)
         elif kind == "control" and isinstance(msg, protocol.Control) and msg.command == "stop":
             self.stopped = self.stopped or "stopped"
         return True
 
+    def _on_packet(self, who: str, data: bytes) -> None:
+        """A robot's step-5 packet: its contents, for the ledger (the relay reports its fates)."""
+        try:
+            sender = int(who)
+        except ValueError:
+            return
+        try:
+            p = decode_packet(data)
+        except PacketError:
+            self.malformed.add(sender)  # its copies carry nothing any robot can use
+            return
+        if p.tick in self.delivered:
+            return  # realtime: it missed its tick at the relay, which reported it missing
+        self.packets[(sender, p.tick)] = p
+        if self.unresolved:
+            self._resolve()
+
+    def _resolvable(self, msg: protocol.Delivery) -> bool:
+        """Whether every forwarded packet of ``msg`` is known (lock-step waits for it; in
+        realtime an unknown one is simply left out)."""
+        if self.realtime:
+            return True
+        return all((r[0], msg.tick) in self.packets or r[0] in self.malformed
+                   for r in msg.links if r[2] > 0)
+
+    def _resolve(self) -> None:
+        """Take in the relay's deliveries, in order, once the packets they forward are known."""
+        while self.unresolved and self._resolvable(self.unresolved[0]):
+            self._count_delivery(self.unresolved.pop(0))
+
     def _count_delivery(self, msg: protocol.Delivery) -> None:
-        res = self.result
-        self.links[msg.tick] = {(s, r): copies for s, r, copies, reason in msg.links if reason != "withheld"}
-        self.links.pop(msg.tick - 3, None)
-        for _, _, copies, reason in msg.links:
-            if reason == "withheld":
+        """Count the fates of tick ``msg.tick``'s packets and schedule their arrivals for the
+        ledger: a copy arrives at tick ``tick + 1 + late`` (late copies only under ``reach``)."""
+        res, t = self.result, msg.tick
+        for row in msg.links:
+            i, j, copies, reason = row[:4]
+            late = int(row[4]) if len(row) > 4 else 0
+            if reason in ("withheld", "halted"):
                 self.withheld += 1
                 continue
             res.packets_sent += 1
             res.packets_dropped += copies == 0
-        self.delivered.add(msg.tick)
+            res.packets_late += reason == "late"
+            p = self.packets.get((i, t))
+            if copies and p is not None:
+                at = max(t + 1 + late, self.ledger_next)  # realtime: a delivery that came late
+                self.arrivals.setdefault(at, {}).setdefault(j, []).extend([p] * copies)
+        for key in [key for key in self.packets if key[1] <= t]:
+            del self.packets[key]
+        self.delivered.add(t)
 
-    def _complete(self, k: int, i: int, decs: dict) -> bool:
-        """The monitor's own completeness view from the relay's Delivery(k-1), not the robot's flag.
+    def _why_not(self, k: int, movers: list[int], decs: dict[int, protocol.Decision]) -> dict[int, str]:
+        """What forbade each mover's translation ('' if nothing), from the ledger.
 
-        Exactly one copy from every other robot must have been delivered to ``i``.  Realtime runs
-        may execute tick k before Delivery(k-1) is in; the robot's own report is used then.
+        The ledger begins tick k with every copy delivered for it.  In realtime the world may
+        execute tick k before ``Delivery(k-1)`` is in: the robot's own report is trusted then.
         """
-        rows = self.links.get(k - 1)
-        if rows is None:
-            return k > 0 and i in decs and not decs[i].dropout and self.realtime
-        return all(rows.get((j, i)) == 1 for j in self.roster if j != i)
+        exact = k == 0 or k - 1 in self.delivered
+        arrivals: dict[int, list[Packet]] = {}
+        for t in sorted(t for t in self.arrivals if t <= k):
+            for j, ps in self.arrivals.pop(t).items():
+                arrivals.setdefault(j, []).extend(ps)
+        self.ledger.begin(k, arrivals, self.halted, self.rejoined.pop(k, ()))
+        self.ledger_next = k + 1
+        if exact:
+            return {i: self.ledger.why_not(i, c) for i, c in movers}
+        out = {}
+        for i, _ in movers:
+            d = decs.get(i)
+            if d is None or k == 0:
+                out[i] = "incomplete inbox: no decision"
+            elif self.completeness == STRICT and d.dropout:
+                out[i] = "incomplete inbox (the robot's report)"
+            else:
+                out[i] = ""
+        return out
 
     def _on_netem(self, msg: protocol.NetemState) -> None:
         if self.settings is None:
@@ -211,6 +289,10 @@ class WorldProcess:
     def _missing(self, k: int) -> str:
         """What tick k still waits for (for the stall message)."""
         if k > 0 and k - 1 not in self.delivered:
+            if any(d.tick == k - 1 for d in self.unresolved):
+                d = next(d for d in self.unresolved if d.tick == k - 1)
+                need = sorted({r[0] for r in d.links if r[2] > 0 and (r[0], d.tick) not in self.packets})
+                return f"tick {k - 1}: the packet of " + ", ".join(f"robot-{i}" for i in need)
             return f"tick {k - 1}: the relay's delivery"
         if not self._have_digests(k):
             return f"tick {k}: " + ", ".join(f"robot-{i} digest" for i in self.roster
@@ -230,7 +312,11 @@ class WorldProcess:
 
     # -- the loop ----------------------------------------------------------------------------
     def _publish_start(self, k: int) -> None:
-        self.bus.put(keys.TICK, protocol.encode(protocol.Tick(k, self.sim_time)))
+        """``Tick(k)`` with the robots halted and rejoined in tick k (docs/semantics.md 3b; the
+        world halts no robot yet, so both are empty for now)."""
+        halted = tuple(sorted(self.halted.items()))
+        rejoined = tuple((j, kr, c[0], c[1]) for j, kr, c in self.rejoined.get(k, ()))
+        self.bus.put(keys.TICK, protocol.encode(protocol.Tick(k, self.sim_time, halted, rejoined)))
 
     def _poses_msg(self, k: int, poses: dict, cells: dict[int, State]) -> protocol.Poses:
         rows = tuple((i, float(poses[i][0]), float(poses[i][1]), float(poses[i][2]),
@@ -331,10 +417,8 @@ class WorldProcess:
         after = {i: s[0] for i, s in after_states.items()}
         last = self._last_decisions(k)  # each robot's latest step before tick k
         announced = {i: (last[i].next_cell if i in last else None) for i in self.roster}
-        complete = {i: self._complete(k, i, decs) for i in self.roster}
-        sent_prev = {i: Packet(i, d.tick, 0, d.cell, d.heading, d.next_cell, d.blocked)
-                     for i, d in last.items()}
-        found = check_tick(k, before, after, announced, complete, sent_prev)
+        why = self._why_not(k, [(i, after[i]) for i in self.roster if after[i] != before[i]], decs)
+        found = check_tick(k, before, after, announced, {}, {}, why)
         found += self._physical(k, report, after_states)
         for v in found:
             res.violations.append(v)
@@ -342,6 +426,8 @@ class WorldProcess:
         for i in self.roster:
             d = decs.get(i)
             if d is not None:
+                res.robot_ticks += 1
+                res.full_knowledge_ticks += d.full_knowledge
                 res.shield_overrides += d.overridden
                 res.avoidance_trajectories += d.event in ("avoidance", "yield")
             moved = after[i] != before[i]
@@ -398,9 +484,8 @@ class WorldProcess:
     def _finish(self, k: int, t0: float) -> dict:
         res = self.result
         res.ticks = k
-        if not res.all_arrived and not res.deadlock:
-            waiting = [i for i, a in zip(self.roster, res.arrived) if not a]
-            res.deadlock = k > 0 and all(self.still[i] >= STUCK_TICKS for i in waiting)
+        last_reason = {i: ds[-1].reason for i, ds in self.recent.items() if ds}
+        end_verdict(res, self.still, last_reason, self.roster)
         if self.stopped and not self.end:
             self.end = self.stopped
         wall = time.monotonic() - t0
@@ -470,7 +555,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             proc = WorldProcess(bus, sc, args.shield, world, args.world, args.seed, args.realtime,
                                 args.tick_s, max_ticks, tuple(args.wait_for), stop,
-                                args.ready_timeout, args.stall_timeout)
+                                args.ready_timeout, args.stall_timeout, args.completeness)
             summary = proc.run()
         finally:
             world.close()

@@ -57,7 +57,9 @@ def netem_cli(endpoint: str, prefix: str, *args: str) -> subprocess.CompletedPro
 
 def test_live_link_cut_stops_robot_1_translating_while_it_lasts(tmp_path) -> None:
     prefix, ep = new_prefix("live"), f"tcp/127.0.0.1:{free_port()}"
-    p = start_run(tmp_path, prefix, ep, "--realtime", "--tick-s", "0.1", "--link", "2:1=1.0", "--max-ticks", "900")
+    # the paper's completeness contract: a robot missing a packet does not translate
+    p = start_run(tmp_path, prefix, ep, "--realtime", "--tick-s", "0.1", "--link", "2:1=1.0", "--max-ticks", "900",
+                  "--completeness", "strict")
     tap = Tap(ep, prefix)
     try:
         assert tap.wait_for(lambda t: t.last_tick() >= 5, GUARD_S), "the fleet did not start"

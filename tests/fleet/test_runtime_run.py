@@ -34,11 +34,13 @@ def assert_no_leftovers(summary: dict, prefix: str) -> None:
 
 
 def sim_result(*args: str):
+    """``fleet sim`` with the same options (its ``--tick-s`` 1 s is the relay's deadline)."""
     p = argparse.ArgumentParser()
     add_scenario_args(p)
     a = p.parse_args(list(args))
     sc = scenario_from_args(a)
-    return FleetSim(sc, a.shield, network_from_args(a, sc), a.seed).run(default_max_ticks(sc))
+    return FleetSim(sc, a.shield, network_from_args(a, sc, deadline_s=1.0), a.seed,
+                    completeness=a.completeness).run(default_max_ticks(sc))
 
 
 @pytest.mark.parametrize("scenario", ["paper-n3", "paper-n4"])
@@ -66,23 +68,42 @@ def test_alpha_reproduces_the_section_vb_deadlock() -> None:
 
 
 @pytest.mark.parametrize("args", [
+    ("--scenario", "paper-n3", "--drop", "0.3", "--completeness", "reach"),
+    ("--scenario", "paper-n3", "--drop", "0.3", "--completeness", "strict"),
     ("--scenario", "paper-n4", "--drop", "0.2", "--seed", "3"),
-    ("--scenario", "paper-n4", "--ge", "0.1,0.3,0.9,0.0", "--duplicate", "0.1", "--seed", "7"),
+    ("--scenario", "paper-n4", "--ge", "0.1,0.3,0.9,0.0", "--duplicate", "0.1", "--seed", "7",
+     "--completeness", "strict"),
     ("--scenario", "paper-n3", "--shield", "alpha"),
-], ids=["n4-drop0.2", "n4-ge-dup", "n3-alpha"])
+], ids=["n3-drop0.3-reach", "n3-drop0.3-strict", "n4-drop0.2", "n4-ge-dup-strict", "n3-alpha"])
 def test_kinematic_lockstep_gives_the_cell_trajectories_of_fleet_sim(args) -> None:
     s = fleet_run(*args, "--world", "kinematic")
-    ref = sim_result(*args)
+    assert_same_run_as_fleet_sim(s, sim_result(*args))
+
+
+def assert_same_run_as_fleet_sim(s: dict, ref) -> None:
+    """Same cell paths, overrides, packet fates and end verdict as ``fleet sim``."""
     assert {int(i): [tuple(c) for c in p] for i, p in s["paths"].items()} == ref.paths
     ref_summary = ref.summary()
-    for k in ("ticks", "arrived", "deadlock", "shield_overrides", "avoidance_trajectories",
-              "packets_sent", "packets_dropped", "makespan", "sum_of_costs", "collisions"):
+    for k in ("ticks", "arrived", "deadlock", "stalled", "completeness", "full_knowledge",
+              "shield_overrides", "avoidance_trajectories", "packets_sent", "packets_dropped",
+              "packets_late", "makespan", "sum_of_costs", "collisions"):
         assert s[k] == ref_summary[k], k
 
 
+def test_late_packets_under_reach_arrive_at_a_later_tick_as_in_fleet_sim() -> None:
+    """--delay 0.8 --jitter 0.4 with 1 s ticks: about half the packets miss their tick; under
+    reach the relay keeps them for a later inbox (none is lost) and the run is fleet sim's."""
+    args = ("--scenario", "paper-n3", "--delay", "0.8", "--jitter", "0.4", "--completeness", "reach")
+    s = fleet_run(*args, "--world", "kinematic", expect=0)
+    assert 0.3 < s["packets_late"] / s["packets_sent"] < 0.7
+    assert s["packets_dropped"] == 0 and s["full_knowledge"] < 1
+    assert_same_run_as_fleet_sim(s, sim_result(*args))
+
+
 def test_a_link_cut_from_the_start_keeps_robot_1_in_place() -> None:
+    """The paper's completeness contract (under reach robot 1 may move on 2's growing reach set)."""
     s = fleet_run("--scenario", "paper-n3", "--world", "kinematic", "--link", "2:1=1.0",
-                  "--max-ticks", "60", expect=1)
+                  "--completeness", "strict", "--max-ticks", "60", expect=1)
     start = load_scenario("paper-n3").robots[0].start
     assert s["paths"]["1"] == [list(start)]
     assert s["collisions"] == 0 and s["ticks"] == 60

@@ -3,7 +3,8 @@
 Checks the lock-step handshake (one final ``Inbox`` per receiver, then ``Delivery``), that the
 relay's decisions are those of a local :class:`netem.loss.LossNetwork` with the same seed (the
 ``fleet sim`` model), withheld packets, malformed packets, and live changes with
-``fleet netem set/show`` taking effect at a tick boundary.
+``fleet netem set/show`` taking effect at a tick boundary.  The late-delivery queue of the
+``reach`` rule is checked in memory: a :class:`netem.relay.Relay` driven through a fake bus.
 """
 from __future__ import annotations
 
@@ -14,10 +15,12 @@ import sys
 import pytest
 
 from fleet import keys, protocol
+from fleet.component import StopFlag
 from fleet.testing import Tap, fleet_argv, new_prefix, processes_mentioning
 from fleet.zconfig import free_port
 from netem.loss import LinkSpec, LossNetwork
-from robot_agent.packet import Packet, encode_packet
+from netem.relay import Relay
+from robot_agent.packet import Packet, decode_packet, encode_packet
 
 ROSTER = (1, 2, 3)
 GUARD_S = 30.0
@@ -80,12 +83,13 @@ def test_lockstep_deliveries_follow_the_seeded_loss_model(relay) -> None:
             for j in ROSTER:
                 if j != i:
                     d = ref.decide(i, j)
-                    expect.append((i, j, 0, "withheld") if (k == 3 and i == 2) else (i, j, d.copies, d.reason))
+                    expect.append((i, j, 0, "withheld", 0) if (k == 3 and i == 2)
+                                  else (i, j, d.copies, d.reason, d.late))
         assert list(rows) == expect
         for j in ROSTER:
             inbox = [m for m in tap.of(protocol.Inbox, keys.robot_key(keys.DELIVERED, j)) if m.tick == k]
             assert len(inbox) == 1 and inbox[0].final
-            want = [encode_packet(packet(i, k)) for (i, jj, c, _) in expect if jj == j for _ in range(c)]
+            want = [encode_packet(packet(i, k)) for (i, jj, c, _, _) in expect if jj == j for _ in range(c)]
             assert list(inbox[0].packets) == want
     assert tap.of(protocol.NetemState)[0].tick == 0  # the settings in force, from the first tick
 
@@ -113,7 +117,7 @@ def test_fleet_netem_set_and_show_change_a_link_at_the_next_tick(relay) -> None:
     for k in (1, 2, 3):
         send_tick(tap, k)
         assert tap.wait_for(lambda t: deliveries(t, k), GUARD_S)
-        rows = {(i, j): (c, why) for i, j, c, why in deliveries(tap, k)[0].links}
+        rows = {(i, j): (c, why) for i, j, c, why, _ in deliveries(tap, k)[0].links}
         assert rows[(2, 1)] == (0, "loss")
     states = tap.of(protocol.NetemState)
     assert [s.tick for s in states] == [0, 1]
@@ -130,5 +134,84 @@ def test_fleet_netem_set_and_show_change_a_link_at_the_next_tick(relay) -> None:
     assert r.returncode == 0
     send_tick(tap, 4)
     assert tap.wait_for(lambda t: deliveries(t, 4), GUARD_S)
-    rows = {(i, j): c for i, j, c, _ in deliveries(tap, 4)[0].links}
+    rows = {(i, j): c for i, j, c, _, _ in deliveries(tap, 4)[0].links}
     assert rows[(2, 1)] == 0 and all(c >= 1 for (i, j), c in rows.items() if (i, j) != (2, 1))
+
+
+class FakeBus:
+    """The :class:`fleet.component.Bus` surface the relay uses, in memory: puts are kept."""
+
+    def __init__(self) -> None:
+        self.puts: list[tuple[str, object]] = []
+
+    def publisher(self, key: str) -> None:
+        pass
+
+    def subscribe(self, key: str, callback) -> None:
+        pass
+
+    def queryable(self, key: str, callback) -> None:
+        pass
+
+    def announce(self) -> None:
+        pass
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.puts.append((key, protocol.decode(payload)))
+
+    def of(self, cls: type, key: str | None = None) -> list:
+        return [m for k, m in self.puts if isinstance(m, cls) and (key is None or k == key)]
+
+
+def drive_relay(keep_late: bool, ticks: int) -> tuple[FakeBus, LossNetwork]:
+    """A lock-step relay (delay 0.8 s + jitter 0.4 s, 1 s ticks) fed ``ticks`` ticks of packets."""
+    net = LossNetwork(11, LinkSpec(0.1, None, 0.8, 0.4, 0.2), deadline_s=1.0, keep_late=keep_late)
+    bus = FakeBus()
+    relay = Relay(bus, ROSTER, net, False, StopFlag())
+    for k in range(ticks):
+        for i in ROSTER:
+            if (i, k) == (2, 4):
+                relay._on("withheld", "2", protocol.encode(protocol.Withheld(k, 2, "test")))
+            else:
+                relay._on("packet", str(i), encode_packet(packet(i, k)))
+    return bus, LossNetwork(11, LinkSpec(0.1, None, 0.8, 0.4, 0.2), deadline_s=1.0, keep_late=keep_late)
+
+
+@pytest.mark.parametrize("keep_late", [True, False], ids=["reach", "strict"])
+def test_late_copies_are_queued_for_the_inbox_of_their_arrival_tick(keep_late: bool) -> None:
+    """Reach: a copy ``late`` ticks late is sent in the final Inbox(k + late), after the copies
+    queued earlier and before that tick's own, exactly as fleet sim's ``pending``; strict: lost."""
+    ticks = 8
+    bus, ref = drive_relay(keep_late, ticks)
+    pending: dict[int, dict[int, list[bytes]]] = {}
+    late_rows = 0
+    for k in range(ticks):
+        expect = []
+        for i in ROSTER:
+            for j in ROSTER:
+                if j == i:
+                    continue
+                d = ref.decide(i, j)
+                if (i, k) == (2, 4):
+                    expect.append((i, j, 0, "withheld", 0))
+                    continue
+                expect.append((i, j, d.copies, d.reason, d.late))
+                late_rows += d.reason == "late"
+                if d.copies:
+                    pending.setdefault(k + 1 + d.late, {}).setdefault(j, []).extend(
+                        [encode_packet(packet(i, k))] * d.copies)
+        [delivery] = [d for d in bus.of(protocol.Delivery) if d.tick == k]
+        assert list(delivery.links) == expect
+        due = pending.pop(k + 1, {})
+        for j in ROSTER:
+            [inbox] = [m for m in bus.of(protocol.Inbox, keys.robot_key(keys.DELIVERED, j)) if m.tick == k]
+            assert inbox.final and list(inbox.packets) == due.get(j, [])
+    assert late_rows > 0
+    late = [r for d in bus.of(protocol.Delivery) for r in d.links if r[3] == "late"]
+    sent_at = [(m.tick, decode_packet(p).tick) for m in bus.of(protocol.Inbox) for p in m.packets]
+    if keep_late:  # kept, and some copies really arrive after the next tick
+        assert all(r[2] > 0 and r[4] >= 1 for r in late)
+        assert any(inbox_tick > tick for inbox_tick, tick in sent_at)
+    else:  # lost: every delivered copy is of the inbox's own tick
+        assert all(r[2] == 0 for r in late)
+        assert all(inbox_tick == tick for inbox_tick, tick in sent_at)

@@ -1,8 +1,9 @@
 """One robot process alone (``python -m robot_agent``) with the test playing the world and relay.
 
 Its decisions and packets must be those of the pure :func:`robot_agent.step.step` on the same
-inputs; late/duplicated/stale/malformed/unknown packets are rejected, counted and survived; a
-packet is withheld when the world reports a pose other than the predicted one; SIGTERM ends it
+inputs, under either completeness rule (``strict``: the core assembles the inbox; ``reach``: the
+raw delivered list and the ``Tick``'s news); duplicated/stale/future/malformed/unknown packets are
+rejected, counted and survived (summarised in the log, not one line each); a packet is withheld when the world reports a pose other than the predicted one; SIGTERM ends it
 cleanly (exit 0, liveliness token gone).
 """
 from __future__ import annotations
@@ -19,7 +20,9 @@ from fleet.sim import decision_message, robot_configs
 from fleet.testing import Tap, fleet_argv, new_prefix, processes_mentioning
 from fleet.zconfig import free_port
 from robot_agent.grid import heading_angle
-from robot_agent.packet import Packet, assemble_inbox, encode_packet
+from robot_agent.memory import TickNews
+from robot_agent.packet import Packet, encode_packet
+from robot_agent.process import decode_items
 from robot_agent.rng import tick_rng
 from robot_agent.step import RobotState, step
 
@@ -27,8 +30,9 @@ GUARD_S = 30.0
 SC = load_scenario("paper-n3")
 
 
-@pytest.fixture
-def robot1():
+@pytest.fixture(params=["strict", "reach"])
+def robot1(request):
+    """(tap, process, completeness) for robot 1 of paper-n3 under each completeness rule."""
     prefix, ep = new_prefix("robot"), f"tcp/127.0.0.1:{free_port()}"
     router = subprocess.Popen(fleet_argv("router", "--listen", ep), stdout=subprocess.PIPE, text=True)
     robot = None
@@ -37,10 +41,11 @@ def robot1():
         assert "listening on" in router.stdout.readline()
         tap = Tap(ep, prefix)
         robot = subprocess.Popen([sys.executable, "-m", "robot_agent", "--id", "1", "--scenario", "paper-n3",
-                                  "--seed", "0", "--connect", ep, "--prefix", prefix, "--log-level", "INFO"],
+                                  "--seed", "0", "--completeness", request.param, "--connect", ep, "--prefix", prefix,
+                                  "--log-level", "INFO"],
                                  stderr=subprocess.PIPE, text=True)
         assert tap.wait_for(lambda t: "robot-1" in t.alive, GUARD_S)
-        yield tap, robot
+        yield tap, robot, request.param
     finally:
         if tap is not None:
             tap.close()
@@ -69,16 +74,16 @@ def decisions(tap: Tap, k: int) -> list[protocol.Decision]:
 
 
 def test_robot_process_runs_the_pure_step_and_survives_bad_packets(robot1) -> None:
-    tap, robot = robot1
-    cfg = robot_configs(SC, "beta")[1]
+    tap, robot, rule = robot1
+    cfg = robot_configs(SC, "beta", rule)[1]
     states = {r.robot_id: (r.start, r.heading) for r in SC.robots}
     st = RobotState.initial(*states[1])
 
     # tick 0: no inbox; the decision and command are step()'s
     start_tick(tap, 0, states)
     assert tap.wait_for(lambda t: decisions(t, 0) and t.of(protocol.Command), GUARD_S)
-    res = step(cfg, st, {}, st.state, tick_rng(0, 1, 0))
-    assert decisions(tap, 0) == [decision_message(0, 1, st.state, res, {}, 0)]
+    res = step(cfg, st, [], st.state, tick_rng(0, 1, 0))
+    assert decisions(tap, 0) == [decision_message(0, 1, st.state, res, [])]
     assert tap.of(protocol.Command) == [protocol.Command(0, 1, int(res.applied))]
     assert not tap.of(Packet)  # no packet before the world reports the motion
 
@@ -88,20 +93,29 @@ def test_robot_process_runs_the_pure_step_and_survives_bad_packets(robot1) -> No
     assert tap.wait_for(lambda t: t.of(Packet), GUARD_S)
     assert tap.of(Packet) == [res.packet]
 
-    # tick 1's inbox: one good packet, a duplicated sender, a stale, a malformed and an unknown one
+    # tick 1's inbox: one good packet, a duplicated sender, a stale/future, a malformed and an
+    # unknown one; Tick(1) names robot 2 as rejoined at tick 1 in its cell (news reach uses)
     p2 = Packet(2, 0, 1, states[2][0], states[2][1], states[2][0])
     p3 = Packet(3, 0, 1, states[3][0], states[3][1], states[3][0])
     stale = Packet(2, 5, 6, states[2][0], states[2][1], states[2][0])
     unknown = Packet(9, 0, 1, (1, 1), 0, (1, 1))
     items = [encode_packet(p) for p in (p2, p3, p3, stale, unknown)] + [b"\x93garbage"]
     tap.put(keys.robot_key(keys.DELIVERED, 1), protocol.encode(protocol.Inbox(0, 1, tuple(items), True)))
-    tap.put(keys.TICK, protocol.encode(protocol.Tick(1)))
+    c2 = states[2][0]
+    tap.put(keys.TICK, protocol.encode(protocol.Tick(1, 0.0, (), ((2, 1, c2[0], c2[1]),))))
     assert tap.wait_for(lambda t: decisions(t, 1), GUARD_S)
-    inbox = assemble_inbox(1, 1, SC.roster, items)
-    assert set(inbox.packets) == {2} and len(inbox.rejected) == 4
-    res1 = step(cfg, res.state, inbox.packets, res.state.state, tick_rng(0, 1, 1))
-    assert decisions(tap, 1) == [decision_message(1, 1, res.state.state, res1, inbox.packets, 4)]
-    assert decisions(tap, 1)[0].dropout and decisions(tap, 1)[0].inbox == (2,)
+    given, packets = decode_items(items)
+    assert len(packets) == 5
+    news = TickNews((), ((2, 1, c2),))
+    res1 = step(cfg, res.state, given, res.state.state, tick_rng(0, 1, 1), news)
+    assert decisions(tap, 1) == [decision_message(1, 1, res.state.state, res1, packets)]
+    d1 = decisions(tap, 1)[0]
+    assert d1.received == ((2, 0), (3, 0), (3, 0), (2, 5), (9, 0))
+    if rule == "strict":
+        assert d1.inbox == (2,) and d1.dropout and d1.rejected == 4  # duplicated, stale, unknown, malformed
+    else:
+        assert d1.inbox == (2, 3) and d1.rejected == 3  # an identical duplicate is harmless
+        assert dict(res1.state.memory)[2].seq == -1  # the rejoin's virtual packet replaced p2
 
     # the world reports a pose other than the predicted one: the packet is withheld
     cell, h = res1.state.state
@@ -115,11 +129,13 @@ def test_robot_process_runs_the_pure_step_and_survives_bad_packets(robot1) -> No
     assert robot.wait(timeout=GUARD_S) == 0
     assert tap.wait_for(lambda t: "robot-1" not in t.alive, GUARD_S)
     err = robot.stderr.read()
-    assert "duplicated" in err and "malformed" in err and "unknown sender" in err and "stale" in err
+    assert "malformed" in err and "unknown sender" in err
+    assert ("duplicated" in err and "stale" in err) if rule == "strict" else "future" in err
+    assert err.count("packets rejected (") == 1  # one summary line, not one line per packet
     assert "Traceback" not in err
 
 
 def test_robot_process_stops_on_control_stop(robot1) -> None:
-    tap, robot = robot1
+    tap, robot, _ = robot1
     tap.put(keys.CONTROL, protocol.encode(protocol.Control("stop")))
     assert robot.wait(timeout=GUARD_S) == 0
