@@ -88,9 +88,13 @@ def test_live_link_cut_stops_robot_1_translating_while_it_lasts(tmp_path) -> Non
             p.kill()
     assert rc == 0 and s is not None, err
     assert s["all_arrived"] and s["collisions"] == 0
-    states = sorted((m.tick, cut_2_1(m.settings)) for m in tap.of(protocol.NetemState))
-    assert [c for _, c in states][:1] == [True]  # the cut from the start
-    assert sum(1 for _, c in states if c) >= 2   # and the live one
+    seen = sorted((m.tick, cut_2_1(m.settings)) for m in tap.of(protocol.NetemState))
+    # realtime ticks start without waiting for the tap, so it may join after NetemState(0)
+    if seen and seen[0][0] == 0:
+        assert seen[0][1]  # the cut from the start
+    cleared = [t for t, c in seen if not c]
+    assert cleared and any(c and t > cleared[0] for t, c in seen)  # lifted, then the live cut
+    states = [(-1, True), *seen]  # before any NetemState the tap saw: the --link 2:1=1.0 cut
 
     def cut_for_packets_of(tick: int) -> bool:
         return [c for t, c in states if t <= tick][-1]
