@@ -22,6 +22,8 @@ from netem.loss import LinkSpec, LossNetwork
 from netem.relay import Relay
 from robot_agent.packet import Packet, decode_packet, encode_packet
 
+from fakes import FakeBus
+
 ROSTER = (1, 2, 3)
 GUARD_S = 30.0
 
@@ -136,31 +138,6 @@ def test_fleet_netem_set_and_show_change_a_link_at_the_next_tick(relay) -> None:
     assert tap.wait_for(lambda t: deliveries(t, 4), GUARD_S)
     rows = {(i, j): c for i, j, c, _, _ in deliveries(tap, 4)[0].links}
     assert rows[(2, 1)] == 0 and all(c >= 1 for (i, j), c in rows.items() if (i, j) != (2, 1))
-
-
-class FakeBus:
-    """The :class:`fleet.component.Bus` surface the relay uses, in memory: puts are kept."""
-
-    def __init__(self) -> None:
-        self.puts: list[tuple[str, object]] = []
-
-    def publisher(self, key: str) -> None:
-        pass
-
-    def subscribe(self, key: str, callback) -> None:
-        pass
-
-    def queryable(self, key: str, callback) -> None:
-        pass
-
-    def announce(self) -> None:
-        pass
-
-    def put(self, key: str, payload: bytes) -> None:
-        self.puts.append((key, protocol.decode(payload)))
-
-    def of(self, cls: type, key: str | None = None) -> list:
-        return [m for k, m in self.puts if isinstance(m, cls) and (key is None or k == key)]
 
 
 def drive_relay(keep_late: bool, ticks: int) -> tuple[FakeBus, LossNetwork]:

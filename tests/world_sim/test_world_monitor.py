@@ -16,31 +16,11 @@ from robot_agent.packet import Packet, encode_packet
 from world_sim.model import make_world
 from world_sim.process import WorldProcess
 
+from fakes import FakeBus
+
 SC = load_scenario("paper-n3")  # starts 1: (8, 2) facing west, 2: (1, 6), 3: (9, 5)
 START = {r.robot_id: (r.start, r.heading) for r in SC.robots}
 ENTER = (7, 2)  # robot 1's cell after a forward move from its start
-
-
-class FakeBus:
-    """The :class:`fleet.component.Bus` surface the world uses; puts are decoded and kept."""
-
-    def __init__(self) -> None:
-        self.puts: list[tuple[str, object]] = []
-
-    def publisher(self, key: str) -> None:
-        pass
-
-    def subscribe(self, key: str, callback) -> None:
-        pass
-
-    def watch_alive(self, callback) -> None:
-        pass
-
-    def announce(self) -> None:
-        pass
-
-    def put(self, key: str, payload: bytes) -> None:
-        self.puts.append((key, protocol.decode(payload)))
 
 
 @pytest.fixture
