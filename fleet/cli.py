@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "fleet.cmd_run",
     "fleet.cmd_netem",
     "fleet.cmd_components",
+    "fleet.cmd_check",
 )
 
 
