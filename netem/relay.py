@@ -37,11 +37,11 @@ import sys
 import time
 from collections.abc import Iterable
 
-from fleet import keys, protocol
-from fleet.component import (Bus, StopFlag, add_connection_args, die_with_parent, open_bus,
+from fleet.wire import keys, protocol
+from fleet.wire.bus import (Bus, StopFlag, add_connection_args, die_with_parent, open_bus,
                              run_component, setup_logging)
-from fleet.errors import UserError
-from fleet.options import add_scenario_args, network_from_args, scenario_from_args
+from fleet.wire.errors import UserError
+from fleet.mission.options import add_scenario_args, network_from_args, scenario_from_args
 from netem.loss import LossNetwork
 from robot_agent.memory import REACH
 from netem.settings import NetemSettings, SettingsError

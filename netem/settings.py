@@ -1,6 +1,6 @@
 """Live loss settings of a relay: a default link spec and per-link overrides, changed by NetemSet.
 
-What: :class:`NetemSettings` applies a :class:`fleet.protocol.NetemSet` (a partial spec for the
+What: :class:`NetemSettings` applies a :class:`fleet.wire.protocol.NetemSet` (a partial spec for the
 default or for one directed link ``"S:R"``, or a clear) and installs the result into a
 :class:`netem.loss.LossNetwork` at a tick boundary.  Why separate: the relay receives changes on
 Zenoh threads at any time, but the network may only change between ticks, so changes are staged
@@ -12,7 +12,7 @@ from __future__ import annotations
 import threading
 from collections.abc import Iterable
 
-from fleet import protocol
+from fleet.wire import protocol
 from netem.loss import LinkSpec, LossNetwork
 
 SPEC_FIELDS = ("drop", "ge", "delay_s", "jitter_s", "duplicate")

@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from fleet.errors import UserError
+from fleet.wire.errors import UserError
 from recordings import commands
 
 

@@ -10,7 +10,7 @@ import argparse
 import json
 import sys
 
-from fleet.errors import UserError
+from fleet.wire.errors import UserError
 
 
 def register(sub: argparse._SubParsersAction) -> None:

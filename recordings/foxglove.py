@@ -25,7 +25,7 @@ import math
 from collections.abc import Iterable
 from typing import Any
 
-from fleet import keys, protocol
+from fleet.wire import keys, protocol
 from recordings.style import robot_rgba01
 from robot_agent.grid import GridMap
 

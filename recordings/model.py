@@ -5,7 +5,7 @@ its raw channels by the tick *inside* each message (never by ``log_time``, which
 in live recordings): decisions and packets per tick and robot, poses and deliveries per tick.
 Messages that do not decode are counted, never fatal: a recording of a faulty run must still be
 inspectable.  Bad input (missing file, not MCAP, no ``run`` metadata, a truncated file where a
-complete one is needed) raises :class:`~fleet.errors.UserError` naming the file.
+complete one is needed) raises :class:`~fleet.wire.errors.UserError` naming the file.
 """
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ from typing import Any
 
 import msgpack
 
-from fleet import keys, protocol
-from fleet.errors import UserError
+from fleet.wire import keys, protocol
+from fleet.wire.errors import UserError
 from recordings.reader import McapContents, scan
 from robot_agent.grid import Cell, GridMap
 from robot_agent.packet import Packet, PacketError, decode_packet

@@ -26,7 +26,7 @@ from matplotlib.animation import PillowWriter  # noqa: E402
 from matplotlib.colors import ListedColormap  # noqa: E402
 from matplotlib.patches import Circle, Rectangle  # noqa: E402
 
-from fleet.errors import UserError  # noqa: E402
+from fleet.wire.errors import UserError  # noqa: E402
 from recordings.model import Recording  # noqa: E402
 from recordings.style import FREE, GRID_LINE, OBSTACLE, robot_hex, robot_rgb  # noqa: E402
 from robot_agent.grid import Cell, GridMap  # noqa: E402

@@ -19,7 +19,7 @@ from mcap.records import (Attachment, Channel, Chunk, DataEnd, Footer, Header, M
                           Schema)
 from mcap.stream_reader import breakup_chunk
 
-from fleet.errors import UserError
+from fleet.wire.errors import UserError
 
 MAGIC = b"\x89MCAP0\r\n"
 

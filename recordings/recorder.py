@@ -24,9 +24,9 @@ import sys
 import time
 from types import FrameType
 
-from fleet import keys, protocol
-from fleet.errors import UserError
-from fleet.options import add_scenario_args, network_from_args, scenario_from_args
+from fleet.wire import keys, protocol
+from fleet.wire.errors import UserError
+from fleet.mission.options import add_scenario_args, network_from_args, scenario_from_args
 from recordings.writer import COMPRESSIONS, McapRecorder, default_path, run_metadata
 
 DEFAULT_PREFIX = "fleet"
@@ -67,8 +67,8 @@ def _extra_meta(items: list[str]) -> dict[str, str]:
 
 
 def zenoh_session(mode: str, connect: list[str], listen: list[str], config_file: str | None):
-    """A Zenoh session (``fleet.zconfig``); a session that cannot open is bad input (exit 2)."""
-    from fleet.zconfig import open_session
+    """A Zenoh session (``fleet.wire.zconfig``); a session that cannot open is bad input (exit 2)."""
+    from fleet.wire.zconfig import open_session
     try:
         return open_session(mode, connect, listen, config_file)
     except UserError:

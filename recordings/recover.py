@@ -13,8 +13,8 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
-from fleet import keys
-from fleet.errors import UserError
+from fleet.wire import keys
+from fleet.wire.errors import UserError
 from recordings.model import message_tick
 from recordings.reader import McapContents, scan
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import msgpack
 
-from fleet import keys
+from fleet.wire import keys
 from recordings.model import NOT_SENT, Recording, message_tick
 from recordings.reader import RawMessage
 from robot_agent.abstraction import Input
@@ -131,7 +131,7 @@ def select(messages: Iterable[RawMessage], from_tick: int | None, to_tick: int |
 def publish(session, prefix: str, msgs: list[Selected], rate: float, loop: bool = False,
             wait_s: float = 1.0) -> int:
     """Put ``msgs`` on Zenoh, paced by their log times divided by ``rate``; returns how many."""
-    from fleet.zconfig import PUT_LOCKSTEP
+    from fleet.wire.zconfig import PUT_LOCKSTEP
     pubs: dict[str, object] = {}
 
     def pub(key: str):

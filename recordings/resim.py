@@ -29,9 +29,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-from fleet.errors import UserError
-from fleet.scenario import RobotSpec, Scenario
-from fleet.sim import decision_message, robot_configs
+from fleet.wire.errors import UserError
+from fleet.mission.scenario import RobotSpec, Scenario
+from fleet.wire.records import decision_message
+from fleet.mission.configs import robot_configs
 from recordings.model import Recording
 from robot_agent.packet import Packet, decode_packet, encode_packet
 from robot_agent.memory import COMPLETENESS, NO_NEWS, REACH, TickNews

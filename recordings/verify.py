@@ -1,9 +1,9 @@
 """``fleet verify``: the safety invariants of docs/semantics.md section 3, checked from a recording alone.
 
-This is deliberately a second implementation, sharing nothing with ``fleet.monitor`` (the online
+This is deliberately a second implementation, sharing nothing with ``fleet.safety.monitor`` (the online
 monitor of the simulation and the world): it reads only recorded messages and the run metadata.
 What every robot *knew* is never taken from the robot's own account (``Decision.inbox``): it is
-rebuilt by :class:`fleet.ledger.Ledger` (the reference implementation of the completeness rule,
+rebuilt by :class:`fleet.safety.ledger.Ledger` (the reference implementation of the completeness rule,
 shared with no robot code) from the recorded packets (``robot/*/packet``, by sender and tick),
 their per-link fates (``relay/delivery`` rows ``(sender, receiver, copies, reason[, late])``: the
 copies of a packet of tick t arrive in the inbox of tick ``t + 1 + late``), and the world's
@@ -54,7 +54,7 @@ import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
-from fleet.ledger import Known, Ledger
+from fleet.safety.ledger import Known, Ledger
 from recordings.model import Recording
 from robot_agent.grid import Cell
 from robot_agent.packet import Packet
@@ -157,7 +157,7 @@ def _arrivals(rec: Recording) -> dict[int, dict[int, list[Packet]]]:
 
 
 class Knowledge:
-    """The :class:`fleet.ledger.Ledger` driven through a recording, one tick at a time."""
+    """The :class:`fleet.safety.ledger.Ledger` driven through a recording, one tick at a time."""
 
     def __init__(self, rec: Recording) -> None:
         self.rec = rec

@@ -1,6 +1,6 @@
 """MCAP writer shared by ``fleet sim --record`` and the recorder process.
 
-One channel per key pattern (``fleet.keys``), message encoding ``msgpack``, the payload exactly as
+One channel per key pattern (``fleet.wire.keys``), message encoding ``msgpack``, the payload exactly as
 it was sent on the wire.  ``log_time`` is the receive time for live recordings; the in-process
 simulation has no clock and logs tick ``k`` at ``k * TICK_NS`` so same-seed runs give identical
 files.  Metadata record ``run`` holds scenario, seed, shield, completeness rule, loss model, map and its
@@ -25,8 +25,8 @@ from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
-from fleet import keys
-from fleet.errors import UserError
+from fleet.wire import keys
+from fleet.wire.errors import UserError
 from recordings import foxglove
 from robot_agent.memory import COMPLETENESS, REACH
 
@@ -127,7 +127,7 @@ class McapRecorder:
         self._unflushed = 0
 
     def sink(self, key: str, payload: bytes, tick: int) -> None:
-        """The ``fleet.sim`` sink: relative key, payload, tick (logged at ``tick * TICK_NS``)."""
+        """The ``fleet.runtime.sim`` sink: relative key, payload, tick (logged at ``tick * TICK_NS``)."""
         self.write(keys.topic_of("", key), payload, tick * TICK_NS)
 
     def close(self) -> None:
@@ -140,7 +140,7 @@ class McapRecorder:
 
 def robot_params(sc, shield: str) -> dict[str, Any]:
     """The RobotConfig parameters beyond the scenario, so ``fleet resim`` rebuilds the same configs."""
-    from fleet.sim import robot_configs
+    from fleet.mission.configs import robot_configs
     cfg = next(iter(robot_configs(sc, shield).values()))
     return {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name in ROBOT_PARAMS}
 

@@ -39,12 +39,13 @@ import time
 from collections import Counter
 from dataclasses import replace
 
-from fleet import keys, protocol
-from fleet.component import (Bus, StopFlag, add_connection_args, die_with_parent, open_bus,
+from fleet.wire import keys, protocol
+from fleet.wire.bus import (Bus, StopFlag, add_connection_args, die_with_parent, open_bus,
                              run_component, setup_logging)
-from fleet.errors import UserError
-from fleet.options import add_scenario_args, scenario_from_args
-from fleet.sim import decision_message, robot_configs
+from fleet.wire.errors import UserError
+from fleet.mission.options import add_scenario_args, scenario_from_args
+from fleet.wire.records import decision_message
+from fleet.mission.configs import robot_configs
 from robot_agent.abstraction import State
 from robot_agent.memory import NO_NEWS, TickNews
 from robot_agent.packet import Packet, PacketError, decode_packet, encode_packet

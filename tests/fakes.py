@@ -1,11 +1,11 @@
 """In-memory stand-ins for the runtime's I/O, so node decisions are tested without processes."""
 from __future__ import annotations
 
-from fleet import protocol
+from fleet.wire import protocol
 
 
 class FakeBus:
-    """The :class:`fleet.component.Bus` surface the nodes use, in memory: puts are decoded and kept."""
+    """The :class:`fleet.wire.bus.Bus` surface the nodes use, in memory: puts are decoded and kept."""
 
     def __init__(self) -> None:
         self.puts: list[tuple[str, object]] = []

@@ -6,10 +6,11 @@ from pathlib import Path
 
 import pytest
 
-CORE = ["grid", "abstraction", "controller", "barrier", "avoidance", "packet", "step", "rng", "reach", "memory", "statebits"]
+ROOT = Path(__file__).resolve().parents[1] / "robot_agent"
+NOT_CORE = {"__init__", "__main__", "process"}  # the robot process is the core's I/O driver
+CORE = sorted(p.stem for p in ROOT.glob("*.py") if p.stem not in NOT_CORE)
 FORBIDDEN_MODULES = {"zenoh", "pybullet", "pybullet_data", "mcap", "time", "socket", "threading",
                      "asyncio", "os", "subprocess", "signal", "datetime", "numpy.random", "secrets"}
-ROOT = Path(__file__).resolve().parents[1] / "robot_agent"
 
 
 def _imports(tree: ast.AST) -> set[str]:

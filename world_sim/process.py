@@ -9,9 +9,9 @@ then runs ticks:
   in before the command deadline, half a tick; a robot that misses it stays put);
 * execute the commands in the world (:func:`world_sim.model.make_world`) and publish the end
   poses at once as ``Poses(k+1)``, so the robots can confirm their motion and announce;
-* check the tick with :func:`fleet.monitor.check_tick` (docs/semantics.md section 3 invariants) and the
+* check the tick with :func:`fleet.safety.monitor.check_tick` (docs/semantics.md section 3 invariants) and the
   physical checks of the world (centre distance >= 2 r_d, contacts, relation R); every violation
-  is an ``Event``.  Whether a translation was allowed is judged by :class:`fleet.ledger.Ledger`,
+  is an ``Event``.  Whether a translation was allowed is judged by :class:`fleet.safety.ledger.Ledger`,
   the independent reference of the completeness rule (``--completeness reach|strict``): it
   rebuilds every robot's knowledge from the packets (``robot/*/packet``) and their per-link fates
   in the relay's ``Delivery`` rows (a late copy arrives at tick ``k + 1 + late``), never from
@@ -22,7 +22,7 @@ then runs ticks:
 
 The run ends as ``fleet sim`` ends it (every robot arrived; a repeated joint state under shield
 alpha and deterministic loss, from the robots' ``Digest`` messages; ``--max-ticks``), or on
-``Control(stop)``; the end-of-run verdict (deadlock or stalled) is :func:`fleet.sim.end_verdict`'s; the world then publishes ``Summary`` and ``Control(stop)`` and exits with the
+``Control(stop)``; the end-of-run verdict (deadlock or stalled) is :func:`fleet.mission.results.end_verdict`'s; the world then publishes ``Summary`` and ``Control(stop)`` and exits with the
 ``fleet sim`` status (0 all arrived, 1 not all arrived, 3 an invariant was violated).
 """
 from __future__ import annotations
@@ -36,16 +36,18 @@ import statistics
 import sys
 import time
 
-from fleet import keys, protocol
-from fleet.cmd_sim import print_summary
-from fleet.component import (Bus, StopFlag, add_connection_args, die_with_parent, open_bus,
+from fleet.wire import keys, protocol
+from fleet.mission.results import print_summary
+from fleet.wire.bus import (Bus, StopFlag, add_connection_args, die_with_parent, open_bus,
                              run_component, setup_logging)
-from fleet.errors import UserError
-from fleet.ledger import Ledger
-from fleet.monitor import Violation, check_tick
-from fleet.options import add_scenario_args, scenario_from_args
-from fleet.scenario import Scenario
-from fleet.sim import SimResult, default_max_ticks, end_verdict, robot_configs
+from fleet.wire.errors import UserError
+from fleet.safety.ledger import Ledger
+from fleet.safety.monitor import Violation, check_tick
+from fleet.mission.options import add_scenario_args, scenario_from_args
+from fleet.mission.scenario import Scenario
+from fleet.mission.results import SimResult, end_verdict
+from fleet.mission.results import default_max_ticks
+from fleet.mission.configs import robot_configs
 from netem.settings import deterministic
 from robot_agent.abstraction import Input, State
 from robot_agent.memory import REACH, STRICT

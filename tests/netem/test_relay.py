@@ -14,10 +14,10 @@ import sys
 
 import pytest
 
-from fleet import keys, protocol
-from fleet.component import StopFlag
-from fleet.testing import Tap, fleet_argv, new_prefix, processes_mentioning
-from fleet.zconfig import free_port
+from fleet.wire import keys, protocol
+from fleet.wire.bus import StopFlag
+from tap import Tap, fleet_argv, new_prefix, processes_mentioning
+from fleet.wire.zconfig import free_port
 from netem.loss import LinkSpec, LossNetwork
 from netem.relay import Relay
 from robot_agent.packet import Packet, decode_packet, encode_packet

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from fleet import keys, protocol
-from fleet.cli import main as fleet_main
+from fleet.wire import keys, protocol
+from fleet.cli.main import main as fleet_main
 from recordings.writer import McapRecorder, TICK_NS
 from robot_agent.grid import GridMap, heading_angle
 from robot_agent.packet import Packet, encode_packet
@@ -156,7 +156,7 @@ def tiny() -> Tiny:
 @pytest.fixture(scope="session")
 def router():
     """A Zenoh router on a free loopback port; yields its endpoint."""
-    from fleet.zconfig import free_port, open_session
+    from fleet.wire.zconfig import free_port, open_session
     ep = f"tcp/127.0.0.1:{free_port()}"
     session = open_session("router", listen=[ep])
     yield ep
@@ -197,7 +197,7 @@ def wait_alive():
 
 @pytest.fixture(scope="session")
 def client(router):
-    from fleet.zconfig import open_session
+    from fleet.wire.zconfig import open_session
     session = open_session("client", connect=[router])
     yield session
     session.close()

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from fleet import keys, protocol
+from fleet.wire import keys, protocol
 from recordings.foxglove import SCENE_UPDATE, TOPIC_SCHEMAS
 from recordings.model import load
 from recordings.reader import scan

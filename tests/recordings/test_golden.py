@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from fleet.cli import main
+from fleet.cli.main import main
 from recordings.reader import scan
 
 DATA = Path(__file__).resolve().parents[1] / "data"

@@ -11,9 +11,9 @@ import time
 
 import pytest
 
-from fleet import keys
-from fleet.scenario import load_scenario
-from fleet.sim import FleetSim
+from fleet.wire import keys
+from fleet.mission.scenario import load_scenario
+from fleet.runtime.sim import FleetSim
 from netem.loss import LossNetwork, bernoulli
 from recordings.model import load, message_tick
 from recordings.reader import scan
@@ -35,7 +35,7 @@ def ticks_of_messages() -> list[list[tuple[str, bytes]]]:
 
 
 def _publish_tick(session, prefix: str, msgs: list[tuple[str, bytes]], pubs: dict) -> None:
-    from fleet.zconfig import PUT_LOCKSTEP
+    from fleet.wire.zconfig import PUT_LOCKSTEP
     for key, payload in msgs:
         if key not in pubs:
             pubs[key] = session.declare_publisher(keys.full(prefix, key), **PUT_LOCKSTEP)

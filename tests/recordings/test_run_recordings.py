@@ -12,7 +12,7 @@ import pytest
 
 from recordings.model import load
 
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("fleet.cmd_run") is None,
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("fleet.cli.cmd_run") is None,
                                 reason="the multi-process runtime (fleet run) is not installed")
 
 

@@ -7,7 +7,7 @@ import os
 import pytest
 from mcap.writer import Writer
 
-from fleet import keys, protocol
+from fleet.wire import keys, protocol
 from recordings.model import decode_meta, load
 from recordings.reader import RawMessage, scan
 from recordings.recover import write_contents

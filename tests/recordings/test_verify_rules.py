@@ -3,7 +3,7 @@ their per-link fates, never from the robots' own ``Decision.inbox``; ``fleet res
 robots with exactly what they received.
 
 Every recording here is a real ``fleet sim --record`` run, made in the test with
-:class:`fleet.sim.FleetSim` and :func:`recordings.writer.open_recorder`, then tampered with.
+:class:`fleet.runtime.sim.FleetSim` and :func:`recordings.writer.open_recorder`, then tampered with.
 """
 from __future__ import annotations
 
@@ -12,11 +12,12 @@ import dataclasses
 
 import pytest
 
-import fleet.sim as fleet_sim
-from fleet import keys, protocol
-from fleet.ledger import Distances
-from fleet.scenario import load_scenario
-from fleet.sim import Fault, FleetSim
+import fleet.runtime.sim as fleet_sim
+from fleet.wire import keys, protocol
+from fleet.safety.ledger import Distances
+from fleet.mission.scenario import load_scenario
+from fleet.mission.results import Fault
+from fleet.runtime.sim import FleetSim
 from netem.loss import LinkSpec, LossNetwork
 from recordings.model import load
 from recordings.reader import scan
@@ -60,7 +61,7 @@ def reach_rec(tmp_path_factory):
 
 def rewrite(src, dst, change):
     """Copy ``src`` to ``dst`` with ``change(topic, decoded) -> bytes | None`` on every raw message
-    (packets decoded with the packet codec, the rest with fleet.protocol)."""
+    (packets decoded with the packet codec, the rest with fleet.wire.protocol)."""
     c = scan(src)
     out = []
     for m in c.messages:

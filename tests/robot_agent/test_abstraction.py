@@ -64,7 +64,7 @@ def test_exact_counts_on_open_3x3() -> None:
 
 
 def test_paper_map_has_51_free_cells() -> None:
-    from fleet.scenario import load_scenario
+    from fleet.mission.scenario import load_scenario
     grid = load_scenario("paper-n3").grid
     assert (grid.width, grid.height) == (11, 11)
     assert len(grid.free_cells()) == 51

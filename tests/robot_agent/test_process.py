@@ -14,11 +14,12 @@ import sys
 
 import pytest
 
-from fleet import keys, protocol
-from fleet.scenario import load_scenario
-from fleet.sim import decision_message, robot_configs
-from fleet.testing import Tap, fleet_argv, new_prefix, processes_mentioning
-from fleet.zconfig import free_port
+from fleet.wire import keys, protocol
+from fleet.mission.scenario import load_scenario
+from fleet.wire.records import decision_message
+from fleet.mission.configs import robot_configs
+from tap import Tap, fleet_argv, new_prefix, processes_mentioning
+from fleet.wire.zconfig import free_port
 from robot_agent.grid import heading_angle
 from robot_agent.memory import TickNews
 from robot_agent.packet import Packet, encode_packet

@@ -34,8 +34,8 @@ def _drive_scenario(world_kind: str, scenario: str = "paper-n4", drop: float = 0
     Asserts every tick that the world's cells are the simulation's states, that nothing touched
     and that the pose stayed within R; returns ``(ticks until all arrived, min distance)``.
     """
-    from fleet.scenario import load_scenario
-    from fleet.sim import FleetSim
+    from fleet.mission.scenario import load_scenario
+    from fleet.runtime.sim import FleetSim
     from netem.loss import LinkSpec, LossNetwork
     from world_sim.model import make_world
 

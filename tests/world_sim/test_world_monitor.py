@@ -1,6 +1,6 @@
 """The world process's safety monitor, driven in memory through a fake bus (no processes).
 
-The monitor judges every translation with :class:`fleet.ledger.Ledger`, rebuilt from the robots'
+The monitor judges every translation with :class:`fleet.safety.ledger.Ledger`, rebuilt from the robots'
 packets and the relay's ``Delivery`` rows (a late copy arrives at tick ``k + 1 + late``), never
 from what the robot reports; it takes a delivery in only once the packets it forwards are known.
 """
@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import pytest
 
-from fleet import keys, protocol
-from fleet.component import StopFlag
-from fleet.scenario import load_scenario
+from fleet.wire import keys, protocol
+from fleet.wire.bus import StopFlag
+from fleet.mission.scenario import load_scenario
 from robot_agent.abstraction import Input
 from robot_agent.packet import Packet, encode_packet
 from world_sim.model import make_world

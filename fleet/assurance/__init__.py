@@ -1,0 +1,1 @@
+"""``fleet check``: the exhaustive model check of the real core."""

@@ -1,0 +1,1 @@
+"""``fleet bench``: the benchmarks and the conventional composed baseline they compare with."""

@@ -1,0 +1,1 @@
+"""The ``fleet`` command line: one module per subcommand; nothing below imports it."""

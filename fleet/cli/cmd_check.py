@@ -1,0 +1,180 @@
+"""``fleet check``: the exhaustive model check of the real step() on tiny maps (fleet/assurance/check.py).
+
+Exit statuses: 0 no reachable state violates an invariant (every searched instance complete),
+1 the search was cut by ``--max-states`` / ``--max-depth`` (nothing found so far, nothing proved),
+2 bad input, 3 an invariant can be violated (the shortest trace is printed, and written as MCAP
+with ``--counterexample``).  Liveness findings (states that cannot reach every goal) are reported
+but do not change the status.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from fleet.assurance.check import (MUTANTS, SUITE_MAPS, SUITE_SMALL, CheckOptions, CheckResult, all_placements,
+                         check, format_trace, suite_scenario, write_counterexample)
+from fleet.wire.errors import UserError
+from fleet.mission.scenario import Scenario, load_map_file, load_scenario, resolve_mapf_file
+from robot_agent.grid import GridMap
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("check", help="exhaustive model check of the real step() on tiny maps")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--scenario", help="a suite map name (" + ", ".join(SUITE_MAPS) + "), built-in or TOML file")
+    g.add_argument("--map", dest="map_file", help="a MAPF .map file (or a suite map name) for --all-placements")
+    g.add_argument("--suite", choices=("small",), help="the built-in suite of tiny maps")
+    p.add_argument("--robots", type=int, default=None, help="robots: 2 or 3 (suite maps and --map)")
+    p.add_argument("--all-placements", action="store_true",
+                   help="every assignment of distinct starts and targets on free cells")
+    p.add_argument("--all-headings", action="store_true", help="with --all-placements: all 4 start headings")
+    p.add_argument("--shield", choices=("alpha", "beta"), default="beta")
+    p.add_argument("--completeness", choices=("reach", "strict"), default="reach")
+    p.add_argument("--max-late", type=int, default=0, metavar="K", help="reach: packets up to K ticks late")
+    p.add_argument("--halts", action="store_true", help="the world may halt any robot at any tick (and rejoin it)")
+    p.add_argument("--max-halts", type=int, default=1, metavar="N", help="halts per robot (default 1)")
+    p.add_argument("--no-rejoin", action="store_true", help="with --halts: halted robots never rejoin")
+    p.add_argument("--mutant", choices=MUTANTS, help="weaken the shield to show the check has teeth")
+    p.add_argument("--max-states", type=int, default=2_000_000, metavar="N",
+                   help="state bound per instance; exceeding it ends the search with status 1")
+    p.add_argument("--max-depth", type=int, default=None, metavar="D", help="tick bound (status 1 if hit)")
+    p.add_argument("--json", action="store_true", help="one JSON object per instance, then a total line")
+    p.add_argument("--counterexample", metavar="FILE.mcap", help="write the shortest counterexample as MCAP")
+    p.add_argument("--progress", action="store_true", help="progress on stderr even when not a TTY")
+    p.set_defaults(func=cmd_check)
+
+
+def _instances(args: argparse.Namespace) -> list[Scenario]:
+    n = args.robots
+    if n is not None and n not in (2, 3):
+        raise UserError("--robots", f"expected 2 or 3, got {n}")
+    if args.all_headings and not args.all_placements:
+        raise UserError("--all-headings", "only valid with --all-placements")
+    if args.suite:
+        if args.all_placements:
+            raise UserError("--all-placements", "not valid with --suite")
+        return [suite_scenario(m, r) for m, r in SUITE_SMALL if n is None or r == n]
+    if args.map_file or (args.scenario and args.all_placements):
+        src = args.map_file or args.scenario
+        if src in SUITE_MAPS:
+            grid, name = GridMap.from_rows(list(SUITE_MAPS[src])), src
+        elif args.map_file:
+            path = resolve_mapf_file(src, "--map", ".map")
+            grid, name = load_map_file(path), path.stem
+        else:
+            sc = load_scenario(src)
+            grid, name = sc.grid, sc.name
+        if not args.all_placements:
+            raise UserError("--map", "needs --all-placements (or use --scenario with a suite map)")
+        if len(grid.free_cells()) > 12:
+            raise UserError("--map", f"{name} has {len(grid.free_cells())} free cells; fleet check is for "
+                                     "tiny maps (at most 12)")
+        return list(all_placements(grid, n or 2, name, args.all_headings))
+    if args.scenario in SUITE_MAPS:
+        return [suite_scenario(args.scenario, n or 2)]
+    if args.scenario:
+        sc = load_scenario(args.scenario)
+        if n is not None and n != len(sc.robots):
+            raise UserError("--robots", f"{sc.name} has {len(sc.robots)} robots, not {n}")
+        if len(sc.robots) > 3:
+            raise UserError("--scenario", f"{sc.name} has {len(sc.robots)} robots; fleet check takes 2 or 3")
+        return [sc]
+    raise UserError("--scenario", "give --scenario NAME|FILE, --map FILE --all-placements, or --suite small")
+
+
+def _options(args: argparse.Namespace) -> CheckOptions:
+    if args.max_late and args.completeness != "reach":
+        raise UserError("--max-late", "late packets count only under --completeness reach")
+    if args.mutant == "no-completeness" and args.completeness != "strict":
+        raise UserError("--mutant", "no-completeness weakens the strict rule: use --completeness strict")
+    if args.mutant == "no-widening" and args.completeness != "reach":
+        raise UserError("--mutant", "no-widening weakens the reach rule: use --completeness reach")
+    opts = CheckOptions(shield=args.shield, completeness=args.completeness, max_late=args.max_late,
+                        halts=args.halts, max_halts=args.max_halts, rejoin=not args.no_rejoin,
+                        mutant=args.mutant, max_states=args.max_states, max_depth=args.max_depth)
+    opts.validate()
+    if args.max_depth is not None and args.max_depth < 1:
+        raise UserError("--max-depth", "must be at least 1")
+    return opts
+
+
+class _Progress:
+    def __init__(self, force: bool) -> None:
+        self.enabled = force or sys.stderr.isatty()
+        self.drawn = False
+
+    def __call__(self, states: int, frontier: int, depth: int) -> None:
+        if self.enabled:
+            sys.stderr.write(f"\r  states {states}  frontier {frontier}  depth {depth}   ")
+            sys.stderr.flush()
+            self.drawn = True
+
+    def close(self) -> None:
+        if self.drawn:
+            sys.stderr.write("\n")
+            self.drawn = False
+
+
+def _line(r: CheckResult) -> str:
+    verdict = ("VIOLATION" if r.violation else "safe" if r.complete else "INCOMPLETE (bound hit)")
+    live = (f"  cannot-reach-goal states {r.stuck_states}" if r.complete and not r.violation else "")
+    return (f"{r.name}: {verdict}  states {r.states}  transitions {r.transitions}  depth {r.depth}  "
+            f"{r.seconds:.2f} s  {r.states_per_s:.0f} states/s  peak {r.peak_mib:.0f} MiB{live}")
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    opts = _options(args)
+    instances = _instances(args)
+    bar = _Progress(args.progress and not args.json)
+    results: list[CheckResult] = []
+    t0 = time.perf_counter()
+    worst = 0
+    first_bad: tuple[Scenario, CheckResult] | None = None
+    quiet = len(instances) > 20 and not args.json
+    for sc in instances:
+        try:
+            r = check(sc, opts, progress=bar)
+        finally:
+            bar.close()
+        results.append(r)
+        worst = max(worst, r.exit_status)
+        if r.violation and first_bad is None:
+            first_bad = (sc, r)
+        if args.json:
+            print(json.dumps(r.summary()))
+        elif not quiet or r.violation or not r.complete:
+            print(_line(r))
+            if r.stuck_states and not quiet:
+                kind = "deadlocked" if opts.shield == "alpha" else "cannot reach all arrived"
+                print(f"  {r.stuck_states} states {kind}; shortest trace ({len(r.stuck_trace)} ticks):")
+                print("\n".join(format_trace(sc, opts, r.stuck_trace)))
+        if r.violation and opts.mutant is None and len(instances) > 1:
+            pass  # keep going: report every instance
+    total = {"instances": len(results), "states": sum(r.states for r in results),
+             "transitions": sum(r.transitions for r in results), "seconds": round(time.perf_counter() - t0, 2),
+             "violations": sum(r.violation is not None for r in results),
+             "incomplete": sum(not r.complete and r.violation is None for r in results),
+             "stuck_instances": sum(r.stuck_states > 0 for r in results),
+             "stuck_states": sum(r.stuck_states for r in results),
+             "peak_mib": round(max((r.peak_mib for r in results), default=0.0), 1), "exit": worst}
+    if args.json:
+        print(json.dumps({"total": total}))
+    else:
+        print(f"total: {total['instances']} instances, {total['states']} states, {total['transitions']} "
+              f"transitions, {total['seconds']} s; violations {total['violations']}, incomplete "
+              f"{total['incomplete']}, instances with cannot-reach-goal states {total['stuck_instances']}")
+    if first_bad is not None:
+        sc, r = first_bad
+        if not args.json:
+            print(f"shortest counterexample ({len(r.violation_trace)} ticks) on {sc.name}: {r.violation}")
+            print("\n".join(format_trace(sc, opts, r.violation_trace)))
+        if args.counterexample:
+            write_counterexample(args.counterexample, sc, opts, r.violation_trace, r.summary())
+            if not args.json:
+                print(f"counterexample written to {Path(args.counterexample)}")
+    elif args.counterexample and not args.json:
+        print("no counterexample: nothing written")
+    return worst

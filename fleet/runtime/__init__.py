@@ -1,0 +1,2 @@
+"""The runtime: the in-process driver (``fleet sim``), the supervisor, the router, and the tap.
+"""

@@ -1,0 +1,220 @@
+"""The in-process fleet simulation: N robots in lock-step, ideal motion, per-link packet loss.
+
+Every robot runs the same pure :func:`robot_agent.step.step` as the robot processes; packets go
+through :class:`netem.loss.LossNetwork`, the model the relay uses.  Each tick emits the messages
+the multi-process runtime puts on Zenoh (to an optional ``sink(topic_key, payload, tick)``), so a
+``fleet sim --record`` file has the same channels as a ``fleet run --record`` file.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import replace
+
+from fleet.wire import keys, protocol
+from fleet.mission.configs import robot_configs
+from fleet.wire.records import decision_message
+from fleet.mission.results import Fault, SimResult, end_verdict
+from fleet.safety.ledger import Ledger
+from fleet.safety.monitor import check_tick
+from fleet.mission.scenario import Scenario
+from netem.loss import LossNetwork
+from robot_agent.grid import heading_angle
+from robot_agent.memory import REACH, TickNews
+from robot_agent.packet import Packet, encode_packet
+from robot_agent.rng import tick_rng
+from robot_agent.step import ALPHA, BETA, RobotState, StepResult, step
+
+Sink = Callable[[str, bytes, int], None]
+
+
+class FleetSim:
+    """Lock-step simulation of a scenario; :meth:`run` returns a :class:`SimResult`.
+
+    ``halts``/``rejoins`` inject the faults of docs/semantics.md 3b: from a halt's tick the
+    robot's controller is dead and the world executes nothing for it; at a rejoin's tick a new
+    controller starts in its cell with an empty memory, and the world executes its commands from
+    the next tick on.  Under ``reach`` a packet delayed past the tick (``--delay/--jitter``)
+    arrives at a later tick instead of being lost.
+    """
+
+    def __init__(self, sc: Scenario, shield: str, network: LossNetwork, seed: int,
+                 sink: Sink | None = None, completeness: str = REACH,
+                 halts: tuple[Fault, ...] = (), rejoins: tuple[Fault, ...] = (),
+                 step_fn: Callable[..., StepResult] | None = None, **params) -> None:
+        self.sc, self.shield, self.net, self.seed, self.sink = sc, shield, network, seed, sink
+        self.step_fn = step_fn or step  # the core's step(); a benchmark passes a timed wrapper
+        self.completeness = completeness
+        network.keep_late = completeness == REACH
+        self.cfgs = robot_configs(sc, shield, completeness, **params)
+        self.states = {r.robot_id: RobotState.initial(r.start, r.heading) for r in sc.robots}
+        self.sensed = {i: s.state for i, s in self.states.items()}
+        self.pending: dict[int, dict[int, list[Packet]]] = {}  # arrival tick -> receiver -> copies
+        self.tick = 0
+        self.still = {i: 0 for i in sc.roster}
+        self.last_reason: dict[int, str] = {}
+        self.halts, self.rejoins = tuple(halts), tuple(rejoins)
+        self.ledger = Ledger(sc.grid, sc.roster, {r.robot_id: r.start for r in sc.robots},
+                             completeness, shield == BETA)
+        drop = network.default.drop if network.default.ge is None else float("nan")
+        self.result = SimResult(sc.name, len(sc.robots), shield, drop, seed, completeness,
+                                arrival_tick={i: None for i in sc.roster},
+                                paths={r.robot_id: [r.start] for r in sc.robots})
+
+    def _emit(self, key: str, msg: object) -> None:
+        """Send a protocol message (or raw packet bytes) to the sink; encode only if there is one."""
+        if self.sink is not None:
+            self.sink(key, msg if isinstance(msg, bytes) else protocol.encode(msg), self.tick)
+
+    def _deterministic(self) -> bool:
+        specs = [self.net.default, *self.net.overrides.values()]
+        return self.shield == ALPHA and not self.halts and all(
+            s.drop in (0.0, 1.0) and s.ge is None and not s.duplicate and not s.jitter_s for s in specs)
+
+    def _news(self, k: int) -> TickNews:
+        """Tick(k)'s halted and rejoined robots; starts the rejoined robots' new controllers."""
+        res = self.result
+        for f in self.halts:
+            if f.tick == k and f.robot not in res.halted:
+                res.halted[f.robot] = k
+        rejoined = []
+        for f in self.rejoins:
+            if f.tick == k and f.robot in res.halted:
+                del res.halted[f.robot]
+                cell, heading = self.sensed[f.robot]
+                self.states[f.robot] = replace(RobotState.initial(cell, heading), tick=k)
+                rejoined.append((f.robot, k, cell))
+        return TickNews(tuple(sorted(res.halted.items())), tuple(rejoined))
+
+    def step_all(self) -> dict[int, StepResult]:
+        """Run one tick of every live robot, deliver their packets and check the invariants."""
+        k, res, sc = self.tick, self.result, self.sc
+        news = self._news(k)
+        before = {i: s[0] for i, s in self.sensed.items()}
+        arrivals = self.pending.pop(k, {})
+        self._emit(keys.TICK, protocol.Tick(k, 0.0, news.halted,
+                                            tuple((j, kr, c[0], c[1]) for j, kr, c in news.rejoined)))
+        if self.sink is not None:
+            self._emit(keys.POSES, self._poses())
+        self.ledger.begin(k, arrivals, res.halted, news.rejoined)
+        results: dict[int, StepResult] = {}
+        for i in sc.roster:
+            if i in res.halted:
+                continue
+            got = arrivals.get(i, [])
+            r = self.step_fn(self.cfgs[i], self.states[i], got, self.sensed[i], tick_rng(self.seed, i, k), news)
+            results[i] = r
+            res.robot_ticks += 1
+            res.full_knowledge_ticks += r.full_knowledge
+            self.last_reason[i] = r.reason
+            if self.sink is not None:
+                self._emit(keys.robot_key(keys.DECISION, i), decision_message(k, i, self.sensed[i], r, got))
+                self._emit(keys.robot_key(keys.COMMAND, i), protocol.Command(k, i, int(r.applied)))
+            res.shield_overrides += r.overridden
+            res.avoidance_trajectories += r.event in ("avoidance", "yield")
+        rejoined = {j for j, _, _ in news.rejoined}
+        executed = {i: r.state.state for i, r in results.items() if i not in rejoined}
+        after_states = {i: executed.get(i, self.sensed[i]) for i in sc.roster}
+        after = {i: s[0] for i, s in after_states.items()}
+        announced = {i: self.states[i].announced for i in sc.roster}
+        why = {i: self.ledger.why_not(i, after[i]) for i in sc.roster if after[i] != before[i]}
+        for v in check_tick(k, before, after, announced, {}, {}, why):
+            res.violations.append(v)
+            self._emit(keys.EVENT, protocol.Event(k, v.kind, v.robots, v.cells))
+        sent = {i: r.packet for i, r in results.items() if after_states[i] == r.state.state}
+        self._deliver(k, sent)
+        for i, r in results.items():
+            self.states[i] = r.state
+        self._account(k, before, after_states)
+        self.tick = k + 1
+        res.ticks = self.tick
+        return results
+
+    def _account(self, k: int, before: dict, after_states: dict) -> None:
+        res = self.result
+        for i in self.sc.roster:
+            moved = after_states[i][0] != before[i]
+            self.sensed[i] = after_states[i]
+            self.still[i] = 0 if moved else self.still[i] + 1
+            if moved:
+                res.paths[i].append(after_states[i][0])
+            at_goal = self.cfgs[i].controller.at_goal(after_states[i])
+            if at_goal and res.arrival_tick[i] is None:
+                res.arrival_tick[i] = k + 1
+            elif not at_goal:
+                res.arrival_tick[i] = None
+
+    def _deliver(self, k: int, sent: dict[int, Packet]) -> None:
+        """Step 5 through the loss model: one decision per directed link, as the relay does."""
+        rows = []
+        res, decide, pending, roster = self.result, self.net.decide, self.pending, self.sc.roster
+        sent_n = dropped = late = 0
+        for i in roster:
+            p = sent.get(i)
+            if p is not None and self.sink is not None:
+                self._emit(keys.robot_key(keys.PACKET, i), encode_packet(p))
+            gone = "halted" if i in res.halted else "withheld"
+            for j in roster:
+                if j == i:
+                    continue
+                d = decide(i, j)
+                if p is None:
+                    rows.append((i, j, 0, gone, 0))
+                    continue
+                sent_n += 1
+                if d.copies:
+                    pending.setdefault(k + 1 + d.late, {}).setdefault(j, []).extend([p] * d.copies)
+                else:
+                    dropped += 1
+                late += d.reason == "late"
+                rows.append((i, j, d.copies, d.reason, d.late))
+        res.packets_sent += sent_n
+        res.packets_dropped += dropped
+        res.packets_late += late
+        self._emit(keys.DELIVERY, protocol.Delivery(k, tuple(rows)))
+
+    def _poses(self) -> protocol.Poses:
+        rows = []
+        for i, s in self.states.items():
+            x, y = self.sc.grid.centre(s.cell)
+            rows.append((i, x, y, heading_angle(s.heading), s.cell[0], s.cell[1], s.heading))
+        return protocol.Poses(self.tick, tuple(rows))
+
+    def _joint_key(self) -> tuple:
+        """The joint state with absolute ticks removed (memory ticks become ages): a repeat
+        proves a cycle (alpha, deterministic loss)."""
+        k = self.tick
+
+        def canon(p: Packet) -> Packet:
+            return replace(p, tick=k - p.tick, seq=0)
+
+        states = tuple(replace(s, tick=0, seq=0, memory=tuple((j, canon(p)) for j, p in s.memory))
+                       for s in self.states.values())
+        pending = tuple(sorted((t - k, j, tuple(canon(p) for p in ps))
+                               for t, by in self.pending.items() for j, ps in by.items()))
+        return (states, tuple(self.sensed.values()), pending)  # kept whole: a hash collision would fake a proof
+
+    def run(self, max_ticks: int, on_tick: Callable[["FleetSim"], None] | None = None) -> SimResult:
+        """Tick until all arrive, a provable deadlock (repeated joint state), or ``max_ticks``."""
+        seen: set[tuple] = set()
+        det = self._deterministic()
+        res = self.result
+        while self.tick < max_ticks:
+            self.step_all()
+            if on_tick:
+                on_tick(self)
+            res.arrived = [res.arrival_tick[i] is not None for i in self.sc.roster]
+            if res.all_arrived:
+                break
+            if det:
+                key = self._joint_key()
+                if key in seen:
+                    res.cycle = res.deadlock = True
+                    break
+                seen.add(key)
+        res.arrived = [res.arrival_tick[i] is not None for i in self.sc.roster]
+        end_verdict(res, self.still, self.last_reason, self.sc.roster)
+        self._emit(keys.SUMMARY, protocol.Summary(res.summary()))
+        return res
+
+
+__all__ = ["FleetSim", "Sink"]

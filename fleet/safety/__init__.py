@@ -1,0 +1,1 @@
+"""Safety monitors: the online invariant check and the independent ledger of what every robot knew."""

@@ -1,0 +1,304 @@
+"""``fleet check``: the exhaustive model check of the real step() (fleet/assurance/check.py).
+
+Sized by instance, not by wall clock: every search here is on a suite map with at most a few
+tens of thousands of states.
+"""
+from __future__ import annotations
+
+import json
+import random
+from itertools import product
+
+import pytest
+
+from fleet.cli import main as cli
+from fleet.assurance.check import (BASE, DROP, MUTANTS, CheckOptions, Joint, Model, check, replay_trace,
+                         suite_scenario, write_counterexample)
+from fleet.safety.ledger import Ledger
+from fleet.safety.monitor import check_tick
+from fleet.mission.configs import robot_configs
+from recordings import verify
+from recordings.model import load
+from robot_agent.step import RobotState, step
+
+# ---------------------------------------------------------------------------------------------
+# safety of the real shield: no reachable violation
+# ---------------------------------------------------------------------------------------------
+
+SAFE = [
+    ("2x2", "alpha", "strict", 0, False),
+    ("2x2", "alpha", "reach", 0, False),
+    ("2x2", "beta", "strict", 0, False),
+    ("2x3", "alpha", "reach", 0, False),
+    ("t-junction", "beta", "strict", 0, False),
+    ("pocket", "alpha", "strict", 0, False),
+]
+
+
+@pytest.mark.parametrize("name,shield,rule,late,halts", SAFE)
+def test_no_violation_reachable(name, shield, rule, late, halts):
+    r = check(suite_scenario(name, 2), CheckOptions(shield=shield, completeness=rule, max_late=late,
+                                                    halts=halts))
+    assert r.violation is None
+    assert r.complete and r.exit_status == 0
+    assert r.states > 1 and r.transitions >= r.states - 1
+
+
+def test_no_violation_with_late_packets():
+    r = check(suite_scenario("2x3", 2), CheckOptions(shield="alpha", completeness="reach", max_late=2))
+    assert r.violation is None and r.complete
+    base = check(suite_scenario("2x3", 2), CheckOptions(shield="alpha", completeness="reach"))
+    assert r.states > base.states  # the in-flight packets are part of the state
+
+
+def test_no_violation_with_halts():
+    r = check(suite_scenario("2x3", 2), CheckOptions(shield="alpha", completeness="reach", halts=True))
+    assert r.violation is None and r.complete
+    base = check(suite_scenario("2x3", 2), CheckOptions(shield="alpha", completeness="reach"))
+    assert r.states > base.states
+
+
+def test_beta_reach_small_is_safe_and_live():
+    r = check(suite_scenario("2x2", 2), CheckOptions(shield="beta", completeness="strict"))
+    assert r.violation is None and r.complete
+    assert r.stuck_states == 0 and r.goal_states > 0
+
+
+def test_alpha_deadlocks_are_counted_with_a_trace():
+    r = check(suite_scenario("2x3", 2), CheckOptions(shield="alpha", completeness="strict"))
+    assert r.violation is None and r.complete
+    assert r.stuck_states > 0  # the head-on deadlock of Sec. V-B
+    assert r.stuck_trace is not None
+    outs = replay_trace(r.model.sc, r.model.opts, r.stuck_trace)
+    assert not any(o.violations for o in outs)
+
+
+# ---------------------------------------------------------------------------------------------
+# exact counts, and a brute-force enumeration that shares nothing with the search
+# ---------------------------------------------------------------------------------------------
+
+def test_exact_count_2x2_alpha_strict():
+    r = check(suite_scenario("2x2", 2), CheckOptions(shield="alpha", completeness="strict"))
+    assert (r.states, r.transitions, r.depth) == (528, 2517, 8)
+
+
+def _brute_force(sc, depth: int) -> set:
+    """Every concrete joint state of alpha/strict within ``depth`` ticks, by plain nested loops
+    (absolute ticks, no canonical forms, no memo), mirroring FleetSim.step_all."""
+    cfgs = robot_configs(sc, "alpha", "strict")
+    roster = sc.roster
+    layer = [Joint(0, {r.robot_id: RobotState.initial(r.start, r.heading) for r in sc.robots},
+                   {r.robot_id: (r.start, r.heading) for r in sc.robots}, [], {})]
+    seen = list(layer)
+    for _ in range(depth):
+        nxt = []
+        for j in layer:
+            got = {i: [p for at, r, p in j.pending if r == i and at == j.k] for i in roster}
+            res = {i: step(cfgs[i], j.robots[i], got[i], j.sensed[i], random.Random(0)) for i in roster}
+            movers = [i for i in roster if res[i].state.cell != j.sensed[i][0]]
+            for stay in product((False, True), repeat=len(movers)):
+                stayed = {i for i, s in zip(movers, stay) if s}
+                after = {i: (j.sensed[i] if i in stayed else res[i].state.state) for i in roster}
+                sent = [i for i in roster if after[i] == res[i].state.state]
+                links = [(s, r) for s in sent for r in roster if r != s]
+                for fate in product((True, False), repeat=len(links)):
+                    pend = [(j.k + 1, r, res[s].packet) for (s, r), ok in zip(links, fate) if ok]
+                    nxt.append(Joint(j.k + 1, {i: res[i].state for i in roster}, after, pend, {}))
+        layer = nxt
+        seen.extend(nxt)
+    return seen
+
+
+def test_brute_force_agrees_with_the_search():
+    sc = suite_scenario("2x2", 2)
+    depth = 4
+    concrete = _brute_force(sc, depth)
+    model = Model(sc, CheckOptions(shield="alpha", completeness="strict"))
+    brute = {model.canon(j) for j in concrete}
+    r = check(sc, CheckOptions(shield="alpha", completeness="strict", max_depth=depth, liveness=False))
+    assert not r.complete  # the depth bound cut the search
+    assert r.states == len(brute)
+    assert len(concrete) > len(brute)  # the canonical forms do merge states
+
+
+# ---------------------------------------------------------------------------------------------
+# canonical forms: one canonical form, identical futures
+# ---------------------------------------------------------------------------------------------
+
+def _concrete_layers(model: Model, depth: int, cap: int = 4000):
+    """Concrete states (absolute ticks) by breadth-first expansion through model.successors."""
+    layer, out = [model.initial()], []
+    for _ in range(depth):
+        out.extend(layer)
+        nxt = []
+        for j in layer:
+            nxt.extend(o.joint for o in model.successors(j))
+        random.Random(len(nxt)).shuffle(nxt)
+        layer = nxt[:cap]
+    out.extend(layer)
+    return out
+
+
+@pytest.mark.parametrize("rule,late,halts,shield", [("reach", 1, False, "beta"), ("reach", 0, True, "alpha"),
+                                                    ("strict", 0, False, "beta")])
+def test_equal_canonical_forms_have_identical_futures(rule, late, halts, shield):
+    sc = suite_scenario("2x2", 2)
+    model = Model(sc, CheckOptions(shield=shield, completeness=rule, max_late=late, halts=halts))
+    groups: dict[tuple, list[Joint]] = {}
+    for j in _concrete_layers(model, 5):
+        groups.setdefault(model.canon(j), []).append(j)
+    pairs = 0
+    for key, js in groups.items():
+        ticks = {j.k for j in js}
+        if len(ticks) < 2:
+            continue
+        a = min(js, key=lambda j: j.k)
+        b = max(js, key=lambda j: j.k)
+        out_a = list(model.successors(a))
+        sa = {(o.choice, model.canon(o.joint)) for o in out_a}
+        sb = {(o.choice, model.canon(o.joint)) for o in model.successors(b)}
+        assert sa == sb, f"ticks {a.k} and {b.k}"
+        # the search's frame (tick BASE) and factored fast path give the same successors, the
+        # same violations, and (counting the random branches each deduplicated outcome stands
+        # for) the same number of resolutions
+        fast = list(model.successor_keys(model.decanon(key)))
+        assert {k2 for _c, k2, _v, _g, _m in fast} == {k2 for _c, k2 in sa}
+        assert {(ch, k2) for ch, k2, _v, _g, _m in fast} <= sa
+        assert sum(m for *_x, m in fast) == len(out_a)
+        viol = {(o.choice, model.canon(o.joint)): bool(o.violations) for o in out_a}
+        assert all(viol[(ch, k2)] == bool(v) for ch, k2, v, _g, _m in fast)
+        pairs += 1
+    assert pairs >= 5
+
+
+def test_canonical_round_trip():
+    sc = suite_scenario("2x2", 2)
+    model = Model(sc, CheckOptions(shield="beta", completeness="reach", max_late=1))
+    for j in _concrete_layers(model, 3, cap=300):
+        key = model.canon(j)
+        assert model.canon(model.decanon(key)) == key
+        assert model.canon(model.decanon(key, k=BASE + 17)) == key
+
+
+# ---------------------------------------------------------------------------------------------
+# mutants: the checker has teeth; counterexamples replay and are flagged by fleet verify
+# ---------------------------------------------------------------------------------------------
+
+MUTANT_RUNS = [
+    ("no-commitment", "2x2", "strict"),
+    ("no-commitment", "2x2", "reach"),
+    ("no-completeness", "2x3", "strict"),
+    ("no-widening", "2x3", "reach"),
+    ("ignore-next", "2x3", "strict"),
+    ("ignore-next", "2x3", "reach"),
+]
+
+
+@pytest.mark.parametrize("mutant,name,rule", MUTANT_RUNS)
+def test_mutant_yields_counterexample(mutant, name, rule, tmp_path):
+    sc = suite_scenario(name, 2)
+    opts = CheckOptions(shield="beta", completeness=rule, mutant=mutant)
+    r = check(sc, opts)
+    assert r.violation is not None and r.exit_status == 3
+    assert r.violation.tick == len(r.violation_trace) - 1  # absolute ticks, shortest trace
+    # the trace replays from tick 0 to the same violation, with an independent Ledger check
+    outs = replay_trace(sc, opts, r.violation_trace)
+    assert outs[-1].violations and not any(o.violations for o in outs[:-1])
+    path = tmp_path / "cx.mcap"
+    write_counterexample(str(path), sc, opts, r.violation_trace, r.summary())
+    rec = load(path)
+    report = verify.verify(rec)
+    assert not report.ok
+    kinds = {f.kind for f in report.findings}
+    assert kinds & {"two robots in one cell", "swap", "entered a cell it had not announced",
+                    "translation with an incomplete inbox", "entered a cell blocked by another robot",
+                    "entered a cell in another robot's reach set", "centre distance below 2 r_d"}
+
+
+def test_every_mutant_is_covered():
+    assert {m for m, _, _ in MUTANT_RUNS} == set(MUTANTS)
+
+
+def test_ledger_flags_the_no_widening_trace():
+    """The reach-set breach itself (not only its collision) is caught by fleet.safety.ledger."""
+    sc = suite_scenario("2x3", 2)
+    opts = CheckOptions(shield="beta", completeness="reach", mutant="no-widening")
+    r = check(sc, opts)
+    outs = replay_trace(sc, opts, r.violation_trace)
+    kinds = {v.kind for v in outs[-1].violations}
+    assert "entered a cell in another robot's reach set" in kinds
+
+
+def test_mutant_patches_are_undone():
+    import robot_agent.step as s
+    before = (s._check, s.reach_view, s.knowledge)
+    check(suite_scenario("2x3", 2), CheckOptions(completeness="reach", mutant="ignore-next"))
+    assert (s._check, s.reach_view, s.knowledge) == before
+
+
+# ---------------------------------------------------------------------------------------------
+# the CLI
+# ---------------------------------------------------------------------------------------------
+
+def test_cli_safe_exit_0(capsys):
+    assert cli.main(["check", "--scenario", "2x2", "--shield", "alpha", "--completeness", "strict"]) == 0
+    out = capsys.readouterr().out
+    assert "2x2-n2: safe  states 528  transitions 2517" in out
+
+
+def test_cli_json(capsys):
+    assert cli.main(["check", "--scenario", "2x2", "--shield", "alpha", "--completeness", "strict", "--json"]) == 0
+    lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    assert lines[0]["states"] == 528 and lines[-1]["total"]["exit"] == 0
+    for key in ("transitions", "depth", "seconds", "peak_mib", "states_per_s"):
+        assert key in lines[0]
+
+
+def test_cli_counterexample_exit_3(tmp_path, capsys):
+    path = tmp_path / "cx.mcap"
+    rc = cli.main(["check", "--scenario", "2x3", "--mutant", "no-widening", "--counterexample", str(path)])
+    assert rc == 3
+    out = capsys.readouterr().out
+    assert "shortest counterexample" in out and path.exists()
+    assert cli.main(["verify", str(path)]) == 3
+    assert cli.main(["replay", str(path), "--plot", str(tmp_path / "x.png")]) == 0
+
+
+def test_cli_max_states_exit_1(capsys):
+    assert cli.main(["check", "--scenario", "2x2", "--max-states", "10"]) == 1
+    assert "INCOMPLETE" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv,option", [
+    (["--scenario", "2x2", "--robots", "5"], "--robots"),
+    (["--scenario", "2x2", "--completeness", "strict", "--max-late", "2"], "--max-late"),
+    (["--scenario", "nowhere"], "--scenario"),
+    (["--scenario", "2x2", "--max-states", "0"], "--max-states"),
+    (["--scenario", "2x2", "--mutant", "no-completeness"], "--mutant"),
+])
+def test_cli_bad_input_exit_2(argv, option, capsys):
+    assert cli.main(["check", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and option in err[0]
+
+
+def test_all_placements_on_a_tiny_map():
+    from fleet.assurance.check import all_placements
+    grid = suite_scenario("2x2", 2).grid
+    scs = list(all_placements(grid, 2, "2x2"))
+    assert len(scs) == 12 * 12  # 4*3 ordered starts x 4*3 ordered targets, headings 0
+    assert len(list(all_placements(grid, 2, "2x2", all_headings=True))) == 144 * 16
+    for sc in scs[:4]:
+        r = check(sc, CheckOptions(shield="alpha", completeness="strict"))
+        assert r.violation is None and r.complete
+
+
+def test_monitor_is_independent_of_the_robot():
+    """The monitor's why_not comes from the Ledger fed with deliveries, not from the robot."""
+    led = Ledger(suite_scenario("2x2", 2).grid, (1, 2), {1: (0, 0), 2: (1, 1)}, "strict", False)
+    led.begin(1, {}, {})
+    assert led.why_not(1, (1, 0)).startswith("incomplete")
+    v = check_tick(1, {1: (0, 0), 2: (1, 1)}, {1: (1, 0), 2: (1, 1)}, {1: (1, 0)}, {}, {},
+                   {1: led.why_not(1, (1, 0))})
+    assert [x.kind for x in v] == ["translation with an incomplete inbox"]
+    assert DROP == -1

@@ -1,0 +1,134 @@
+"""Test helpers for the runtime: find leftover processes in ``/proc`` and tap a run's messages.
+
+:func:`alive_pids`, :func:`children_of` and :func:`processes_mentioning` look at ``/proc`` (no
+psutil) so a test can prove that no fleet process outlived it; :class:`Tap` is a Zenoh client on a
+run's prefix that decodes and keeps every message it hears, and can send ``NetemSet`` queries like
+``fleet netem set``.
+"""
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from fleet.runtime.launch import FleetRun, fleet_argv, new_prefix, run_fleet  # noqa: F401 (re-exported for tests)
+from fleet.wire import keys, protocol
+from robot_agent.packet import PacketError, decode_packet
+
+
+def _stat(pid: int) -> list[str] | None:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+
+
+def is_running(pid: int) -> bool:
+    """True when ``pid`` exists and is not a zombie."""
+    st = _stat(pid)
+    return st is not None and st[0] != "Z"
+
+
+def alive_pids(pids: Sequence[int]) -> list[int]:
+    return [p for p in pids if is_running(p)]
+
+
+def children_of(pid: int) -> list[int]:
+    out = []
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            st = _stat(int(name))
+            if st is not None and int(st[1]) == pid:
+                out.append(int(name))
+    return out
+
+
+def processes_mentioning(text: str) -> list[int]:
+    """Running processes whose command line contains ``text`` (e.g. a run's prefix or port)."""
+    out = []
+    me = os.getpid()
+    for name in os.listdir("/proc"):
+        if not name.isdigit() or int(name) == me:
+            continue
+        try:
+            with open(f"/proc/{name}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmd and is_running(int(name)):
+            out.append(int(name))
+    return out
+
+
+@dataclass
+class Tap:
+    """A Zenoh client on ``prefix`` that keeps every decoded message (``(rel_key, msg)``)."""
+
+    endpoint: str
+    prefix: str
+    messages: list[tuple[str, Any]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        import zenoh
+
+        from fleet.wire.zconfig import make_config
+        self.cond = threading.Condition()
+        conf = make_config("client", [self.endpoint])
+        conf.insert_json5("connect/timeout_ms", "20000")  # the router may still be starting
+        self.session = zenoh.open(conf)
+        n = len(self.prefix) + 1
+        self.sub = self.session.declare_subscriber(keys.full(self.prefix, "**"),
+                                                   lambda s: self._on(str(s.key_expr)[n:], s.payload.to_bytes()))
+        self.alive: set[str] = set()
+        m = len(keys.full(self.prefix, "alive/"))
+        self.live = self.session.liveliness().declare_subscriber(
+            keys.full(self.prefix, keys.ALIVE), lambda s: self._alive(str(s.key_expr)[m:], s.kind), history=True)
+
+    def _alive(self, name: str, kind) -> None:
+        import zenoh
+        with self.cond:
+            (self.alive.add if kind == zenoh.SampleKind.PUT else self.alive.discard)(name)
+            self.cond.notify_all()
+
+    def _on(self, rel: str, data: bytes) -> None:
+        try:
+            msg: Any = decode_packet(data) if rel.endswith("/packet") else protocol.decode(data)
+        except (PacketError, protocol.MessageError):
+            msg = data
+        with self.cond:
+            self.messages.append((rel, msg))
+            self.cond.notify_all()
+
+    def of(self, kind: type, key: str | None = None) -> list[Any]:
+        with self.cond:
+            return [m for k, m in self.messages if isinstance(m, kind) and (key is None or k == key)]
+
+    def wait_for(self, pred, timeout: float) -> bool:
+        """Wait until ``pred(self)`` holds (a failure guard, not a timing assertion)."""
+        with self.cond:
+            return self.cond.wait_for(lambda: pred(self), timeout)
+
+    def last_tick(self) -> int:
+        ticks = self.of(protocol.Tick)
+        return ticks[-1].tick if ticks else -1
+
+    def netem_set(self, link: str = "", clear: bool = False, **spec: Any) -> protocol.NetemState:
+        """What ``fleet netem set`` does: a NetemSet query; returns the relay's acknowledgement."""
+        msg = protocol.NetemSet(link, spec, clear)
+        for reply in self.session.get(keys.full(self.prefix, keys.NETEM_SET),
+                                      payload=protocol.encode(msg), timeout=5.0):
+            if reply.ok is not None:
+                return protocol.decode(reply.ok.payload.to_bytes())
+            raise RuntimeError(reply.err.payload.to_bytes().decode())
+        raise RuntimeError("no relay answered")
+
+    def put(self, rel: str, payload: bytes) -> None:
+        self.session.put(keys.full(self.prefix, rel), payload)
+
+    def close(self) -> None:
+        self.live.undeclare()
+        self.sub.undeclare()
+        self.session.close()
