@@ -82,10 +82,6 @@ class NetemSettings:
         return {"default": self._default.to_dict(),
                 "links": {f"{s}:{r}": v.to_dict() for (s, r), v in sorted(self._links.items())}}
 
-    def staged(self) -> dict:
-        with self._lock:
-            return self._describe()
-
     def install(self, net: LossNetwork) -> bool:
         """Copy the staged settings into ``net``; True when something changed since last time."""
         with self._lock:

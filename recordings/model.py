@@ -207,8 +207,8 @@ def _delivery_row(r: Any) -> tuple[int, int, int, str, int] | None:
 
 
 def _index(rec: Recording, topic: str, data: bytes) -> None:
-    if topic.startswith("foxglove/") or topic == keys.INBOX:
-        return  # derived channels; inbox copies are the packets again
+    if topic.startswith("foxglove/"):
+        return  # derived channels
     if topic == keys.PACKET:
         try:
             p = decode_packet(data)

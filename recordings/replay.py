@@ -81,8 +81,6 @@ def timeline(rec: Recording) -> Iterator[str]:
 
 def concrete_key(m: RawMessage) -> str | None:
     """The relative Zenoh key a recorded message was published on (None if it cannot be known)."""
-    if m.topic == keys.INBOX:
-        return None
     if "*" not in m.topic:
         return m.topic
     try:

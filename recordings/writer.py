@@ -2,9 +2,12 @@
 
 One channel per key pattern (``fleet.wire.keys``), message encoding ``msgpack``, the payload exactly as
 it was sent on the wire.  ``log_time`` is the receive time for live recordings; the in-process
-simulation has no clock and logs tick ``k`` at ``k * TICK_NS`` so same-seed runs give identical
-files.  Metadata record ``run`` holds scenario, seed, shield, completeness rule, loss model, map and its
-metres-to-cell origin, starts and targets, package versions and the command line; the scenario source is attached as ``scenario.toml``.
+simulation has no clock and logs tick ``k`` at ``k * TICK_NS``, so same-seed runs give the same
+messages, schemas and attachments byte for byte; only the metadata's provenance fields (creation
+time, command line, package versions) differ (tests/recordings/test_golden.py).  Metadata record
+``run`` holds scenario, seed, shield, completeness rule, loss model, map and its metres-to-cell
+origin, starts and targets, package versions and the command line; the scenario source is
+attached as ``scenario.toml``.
 
 Next to the raw channels the writer adds the JSON ``foxglove/*`` channels derived from them
 (:mod:`recordings.foxglove`), so one file serves the project's tools and Foxglove alike.  For live

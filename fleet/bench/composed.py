@@ -180,11 +180,6 @@ def input_digits(u: int, n: int) -> tuple[int, ...]:
     return tuple(reversed(out))
 
 
-def joint_space(model: LocalModel, n: int) -> int:
-    """``L^N``: the size of the mixed-radix joint id space."""
-    return model.size ** n
-
-
 def _joint_states(model: LocalModel, n: int) -> tuple[np.ndarray, np.ndarray]:
     """(sorted joint ids, (S, N) locals) of the N-tuples in pairwise distinct cells."""
     size = model.size

@@ -4,8 +4,8 @@ What: :class:`Supervisor` starts each component as ``python -m MODULE ...`` in i
 (process group), through :mod:`fleet.runtime.lifeline` with ``FLEET_PARENT_PID`` set, so the child asks
 the kernel for SIGTERM when the supervisor dies (``PR_SET_PDEATHSIG``), stderr to a
 per-run log file, and names every child.  It reports a crashed child by name with the tail of its
-log, and :meth:`stop_all` ends everything within a bound: wait for a clean exit, then SIGTERM
-to the process group, a grace period, then SIGKILL.
+log, and :meth:`Supervisor.stop` ends the named children within a bound: wait for a clean exit,
+then SIGTERM to each process group, a grace period, then SIGKILL.
 
 Why: no fleet process may outlive the supervisor, whether it ends normally, by Ctrl-C, by
 SIGTERM or by SIGKILL.

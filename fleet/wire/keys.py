@@ -5,23 +5,30 @@ Relative keys double as the MCAP channel topics: a recording has one channel per
 """
 from __future__ import annotations
 
-# relative key patterns (MCAP topics)
+# --- robots ---------------------------------------------------------------------------------
 PACKET = "robot/*/packet"        # robot -> relay: the step-5 broadcast (robot_agent.packet codec)
-INBOX = "robot/*/inbox"          # relay -> robot: a delivered packet (same bytes)
+WITHHELD = "robot/*/withheld"    # robot -> relay: no packet this tick (its motion did not happen)
+DELIVERED = "robot/*/delivered"  # relay -> robot: the packets delivered to it (protocol.Inbox)
 COMMAND = "robot/*/cmd"          # robot -> world: the input to execute this tick
 DECISION = "robot/*/decision"    # robot -> recorder: what the controller and shield decided
+DIGEST = "robot/*/digest"        # robot -> world: joint-state digest for cycle detection (alpha)
+
+# --- world ----------------------------------------------------------------------------------
+TICK = "world/tick"              # world -> all: the clock (and halted/rejoined robots)
 POSES = "world/poses"            # world -> all: sensed poses at the start of a tick
-TICK = "world/tick"              # world -> all: the clock
 EVENT = "world/event"            # world -> all: invariant violations and contacts
+STATUS = "world/status"          # world -> supervisor: per-tick progress (protocol.Status)
+
+# --- relay and loss settings ----------------------------------------------------------------
 DELIVERY = "relay/delivery"      # relay -> recorder: per tick, the fate of every packet
 NETEM_SET = "netem/set"          # CLI -> relay: change loss settings
 NETEM_STATE = "netem/state"      # relay -> all: loss settings in force (on every change)
+
+# --- the run --------------------------------------------------------------------------------
 CONTROL = "fleet/control"        # supervisor -> all: stop
 SUMMARY = "fleet/summary"        # supervisor/sim -> recorder: the run's summary
 ALIVE = "alive/*"                # liveliness tokens: alive/<component>
-
-TOPICS = (PACKET, INBOX, COMMAND, DECISION, POSES, TICK, EVENT, DELIVERY, NETEM_SET, NETEM_STATE,
-          CONTROL, SUMMARY)
+RECORDER = "recorder"            # the recorder's component name: liveliness token alive/recorder
 
 
 def robot_key(pattern: str, robot: int) -> str:
@@ -47,16 +54,5 @@ def topic_of(prefix: str, key: str) -> str:
 
 
 def alive(component: str) -> str:
+    """The liveliness token of one component."""
     return f"alive/{component}"
-
-
-# --- recordings (appended by the recording helper) -------------------------------------------
-RECORDER = "recorder"            # the recorder's component name: liveliness token alive/recorder
-
-# --- multi-process runtime (issue 3) ---
-DELIVERED = "robot/*/delivered"  # relay -> robot: the packets delivered to it (protocol.Inbox)
-WITHHELD = "robot/*/withheld"    # robot -> relay: no packet this tick (its motion did not happen)
-DIGEST = "robot/*/digest"        # robot -> world: joint-state digest for cycle detection (alpha)
-STATUS = "world/status"          # world -> supervisor: per-tick progress (protocol.Status)
-
-RUNTIME_TOPICS = (DELIVERED, WITHHELD, DIGEST, STATUS)

@@ -116,9 +116,59 @@ class Summary:
     summary: dict
 
 
+@dataclass(frozen=True)
+class Inbox:
+    """Relay -> one robot: wire packets delivered for ``tick`` (sent at step 5 of that tick).
+
+    Lock-step: exactly one message per receiver and tick with ``final`` set, so the robot knows
+    its inbox is complete (FIFO on one key).  Realtime: one message per delivered packet as its
+    delay expires, ``final`` unset; whatever has not arrived by the next tick counts as missing.
+    """
+
+    tick: int
+    receiver: int
+    packets: tuple[bytes, ...]
+    final: bool = True
+
+
+@dataclass(frozen=True)
+class Withheld:
+    """Robot -> relay: no packet for ``tick``; the world did not carry out its motion."""
+
+    tick: int
+    robot: int
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class Digest:
+    """Robot -> world: a digest of its state and pending packets at the start of ``tick``.
+
+    The joint digest repeating under deterministic settings proves a cycle, the rule
+    ``fleet sim`` uses to end a shield-alpha deadlock.
+    """
+
+    tick: int
+    robot: int
+    digest: int
+
+
+@dataclass(frozen=True)
+class Status:
+    """World -> supervisor: progress after ``tick`` ticks (drives the progress bar)."""
+
+    tick: int
+    arrived: int
+    dropped: int
+    overrides: int
+    min_distance_m: float = float("inf")
+
+
+# --- the codec ------------------------------------------------------------------------------
+
 MESSAGES: dict[str, type] = {c.__name__: c for c in
-                             (Decision, Command, Poses, Tick, Event, Delivery, NetemSet, NetemState,
-                              Control, Summary)}
+                             (Tick, Poses, Event, Status, Decision, Command, Withheld, Digest, Inbox,
+                              Delivery, NetemSet, NetemState, Control, Summary)}
 
 
 _FIELDS: dict[type, tuple[str, ...]] = {}
@@ -177,56 +227,3 @@ def from_wire(m: Any) -> Any:
         return cls(**{k: (m[k] if free else _tuplify(m[k])) for k in _names(cls) if k in m})
     except TypeError as exc:
         raise MessageError(f"{cls.__name__}: {exc}") from None
-
-
-# --- multi-process runtime (issue 3) ---
-
-@dataclass(frozen=True)
-class Inbox:
-    """Relay -> one robot: wire packets delivered for ``tick`` (sent at step 5 of that tick).
-
-    Lock-step: exactly one message per receiver and tick with ``final`` set, so the robot knows
-    its inbox is complete (FIFO on one key).  Realtime: one message per delivered packet as its
-    delay expires, ``final`` unset; whatever has not arrived by the next tick counts as missing.
-    """
-
-    tick: int
-    receiver: int
-    packets: tuple[bytes, ...]
-    final: bool = True
-
-
-@dataclass(frozen=True)
-class Withheld:
-    """Robot -> relay: no packet for ``tick``; the world did not carry out its motion."""
-
-    tick: int
-    robot: int
-    reason: str = ""
-
-
-@dataclass(frozen=True)
-class Digest:
-    """Robot -> world: a digest of its state and pending packets at the start of ``tick``.
-
-    The joint digest repeating under deterministic settings proves a cycle, the rule
-    ``fleet sim`` uses to end a shield-alpha deadlock.
-    """
-
-    tick: int
-    robot: int
-    digest: int
-
-
-@dataclass(frozen=True)
-class Status:
-    """World -> supervisor: progress after ``tick`` ticks (drives the progress bar)."""
-
-    tick: int
-    arrived: int
-    dropped: int
-    overrides: int
-    min_distance_m: float = float("inf")
-
-
-MESSAGES.update({c.__name__: c for c in (Inbox, Withheld, Digest, Status)})

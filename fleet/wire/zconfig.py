@@ -15,10 +15,9 @@ import zenoh
 
 from fleet.wire.errors import UserError
 
-# For ``declare_publisher`` (``Session.put`` takes no ``reliability``: use PUT_BLOCK there).
+# For ``declare_publisher``: lock-step traffic is reliable and blocks rather than drops.
 PUT_LOCKSTEP = {"congestion_control": zenoh.CongestionControl.BLOCK,
                 "reliability": zenoh.Reliability.RELIABLE}
-PUT_BLOCK = {"congestion_control": zenoh.CongestionControl.BLOCK}
 
 
 def free_port(host: str = "127.0.0.1") -> int:
