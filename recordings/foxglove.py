@@ -14,9 +14,14 @@ with Foxglove's well-known schemas (schema encoding ``jsonschema``, message enco
   shield overrode it.
 
 The schemas below are written out here with the field names of Foxglove's published JSON schemas
-(``foxglove-sdk/schemas/jsonschema``), restricted to the fields this module fills.  Everything is
-a pure function of the raw messages and the run metadata, so same-seed simulations give
-byte-identical derived channels.
+(``foxglove-sdk/schemas/jsonschema``), restricted to the fields this module fills.  They are the
+project's copy, not fetched from the ``foxglove-sdk`` Python package at run time: that package ships
+no JSON schemas for the well-known types (``foxglove.messages.SceneUpdate.get_schema()`` is the
+protobuf ``FileDescriptorSet``), it is a large native wheel, and the recorded schema bytes would then
+depend on which SDK is installed.  ``tests/recordings/test_foxglove.py`` (test extra
+``foxglove-sdk``) checks these schemas and every recorded message against the SDK's definitions.
+Everything is a pure function of the raw messages and the run metadata, so same-seed simulations
+give byte-identical derived channels.
 """
 from __future__ import annotations
 

@@ -27,6 +27,7 @@ from fleet.wire import keys, protocol
 from fleet.mission.results import print_summary
 from fleet.wire.bus import Bus, check_prefix, open_bus
 from fleet.wire.errors import UserError
+from fleet.mission.spec import RunSpec, write_spec
 from fleet.mission.options import add_scenario_args, network_from_args, scenario_from_args
 from fleet.cli.progress import Progress
 from fleet.mission.results import default_max_ticks
@@ -77,33 +78,6 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     z.add_argument("--log-level", default="WARNING", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
                    help="the components' log level (logs are kept when a component fails)")
     z.add_argument("--keep-logs", action="store_true", help="keep the components' log directory")
-
-
-def scenario_argv(args: argparse.Namespace) -> list[str]:
-    """The scenario options, forwarded to every component so each loads the same scenario."""
-    out: list[str] = []
-    if args.scenario:
-        out += ["--scenario", args.scenario]
-    if args.map_file:
-        out += ["--map", args.map_file]
-    if args.scen:
-        out += ["--scen", args.scen]
-    if args.robots is not None:
-        out += ["--robots", str(args.robots)]
-    out += ["--shield", args.shield, "--completeness", args.completeness, "--seed", str(args.seed)]
-    if args.max_ticks is not None:
-        out += ["--max-ticks", str(args.max_ticks)]
-    return out
-
-
-def loss_argv(args: argparse.Namespace) -> list[str]:
-    out = ["--drop", repr(args.drop), "--delay", repr(args.delay), "--jitter", repr(args.jitter),
-           "--duplicate", repr(args.duplicate)]
-    if args.ge:
-        out += ["--ge", args.ge]
-    for link in args.link:
-        out += ["--link", link]
-    return out
 
 
 class _Watch:
@@ -208,7 +182,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                   f"{'realtime' if args.realtime else 'lock-step'}; router {endpoint}, prefix {prefix}\n"
                   f"       change loss live: fleet netem set --drop 0.3 | --link 2:1 --drop 1.0",
                   file=sys.stderr)
-        _start_components(sup, args, sc, endpoint, prefix)
+        _start_components(sup, args, sc, net, endpoint, prefix)
         _wait_live(sup, watch, sig, args.ready_timeout)
         summary = _run_until_done(sup, watch, bus, sig, max_ticks, len(sc.robots), args)
         if summary is not None and summary.get("end", "").startswith("aborted"):
@@ -262,26 +236,20 @@ def _run_port() -> int:
     return port
 
 
-def _start_components(sup: Supervisor, args: argparse.Namespace, sc, endpoint: str, prefix: str) -> None:
-    conn = ["--connect", endpoint, "--prefix", prefix, "--log-level", args.log_level,
-            "--connect-timeout", repr(args.ready_timeout)]
-    if args.zenoh_config:
-        conn += ["--zenoh-config", args.zenoh_config]
-    scen = scenario_argv(args)
-    mode = ["--realtime"] if args.realtime else []
-    tick = ["--tick-s", repr(args.tick_s)]
+def _start_components(sup: Supervisor, args: argparse.Namespace, sc, net, endpoint: str, prefix: str) -> None:
+    """Start the recorder, the world, the relay and the robots, each with the one run spec."""
+    spec = RunSpec(sc, args.shield, args.completeness, args.seed, net.describe(), args.max_ticks,
+                   args.realtime, args.tick_s, (endpoint,), prefix, args.zenoh_config)
+    common = ["--spec", str(write_spec(spec, sup.log_dir / "run-spec.json"))]
+    proc = ["--log-level", args.log_level, "--connect-timeout", repr(args.ready_timeout)]
     wait = ["--wait-for", "supervisor"] + (["--wait-for", "recorder"] if args.record else [])
     if args.record:
-        rec_conn = ["--connect", endpoint, "--prefix", prefix]
-        if args.zenoh_config:
-            rec_conn += ["--zenoh-config", args.zenoh_config]
-        sup.start("recorder", "recordings", ["record", "--out", args.record, *rec_conn, *scen,
-                                             *loss_argv(args)])
-    sup.start("world", "world_sim", ["--world", args.world, *(["--gui"] if args.gui else []), *mode,
-                                     *tick, *wait, "--json", *scen, *conn])
-    sup.start("relay", "netem", [*mode, *tick, *scen, *loss_argv(args), *conn])
+        sup.start("recorder", "recordings", ["record", *common, "--out", args.record])
+    sup.start("world", "world_sim", [*common, "--world", args.world, *(["--gui"] if args.gui else []),
+                                     *wait, "--json", *proc])
+    sup.start("relay", "netem", [*common, *proc])
     for r in sc.robots:
-        sup.start(f"robot-{r.robot_id}", "robot_agent", ["--id", str(r.robot_id), *mode, *scen, *conn])
+        sup.start(f"robot-{r.robot_id}", "robot_agent", [*common, "--id", str(r.robot_id), *proc])
 
 
 def _wait_live(sup: Supervisor, watch: _Watch, sig: _Signals, timeout: float) -> None:

@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "fleet.cli.cmd_netem",
     "fleet.cli.cmd_components",
     "fleet.cli.cmd_check",
+    "fleet.cli.cmd_spec",
 )
 
 

@@ -1,10 +1,13 @@
-"""Command-line options shared by ``fleet sim`` and ``fleet run``: scenario, shield, loss, seed."""
+"""Command-line options shared by ``fleet sim``, ``fleet run`` and every component: scenario,
+shield, completeness, loss, seed, or one ``--spec FILE`` (:mod:`fleet.mission.spec`) that stands
+for all of them."""
 from __future__ import annotations
 
 import argparse
 
 from fleet.wire.errors import UserError
 from fleet.mission.scenario import Scenario, from_mapf, load_scenario
+from fleet.mission.spec import SpecAction
 from netem.loss import LinkSpec, LossNetwork
 
 DEFAULT_SCENARIO = "paper-n4"
@@ -12,6 +15,9 @@ DEFAULT_SCENARIO = "paper-n4"
 
 def add_scenario_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("scenario")
+    g.add_argument("--spec", action=SpecAction, metavar="FILE", default=None,
+                   help="a run spec written by fleet run (scenario, rule, loss, seed, endpoints): "
+                        "stands for those options; give it first, later options override it")
     g.add_argument("--scenario", default=None, help=f"built-in name or TOML file (default {DEFAULT_SCENARIO})")
     g.add_argument("--map", dest="map_file",
                    help="a MAPF benchmark .map file, or a shipped map's name (e.g. random-32-32-20)")
@@ -36,6 +42,9 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
 
 
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
+    spec = getattr(args, "spec", None)
+    if spec is not None:
+        return spec.scenario
     if args.map_file:
         if args.scenario:
             raise UserError("--scenario", "give either --scenario or --map, not both")
@@ -83,6 +92,9 @@ def spec_from_args(args: argparse.Namespace) -> LinkSpec:
 
 
 def network_from_args(args: argparse.Namespace, sc: Scenario, deadline_s: float | None = None) -> LossNetwork:
+    spec = getattr(args, "spec", None)
+    if spec is not None:
+        return spec.network_model(deadline_s)
     base = spec_from_args(args)
     net = LossNetwork(args.seed, base, deadline_s=deadline_s)
     for text in args.link:

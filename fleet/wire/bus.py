@@ -37,9 +37,10 @@ log = logging.getLogger("fleet")
 def add_connection_args(p: argparse.ArgumentParser, required: bool = True) -> None:
     """``--connect``, ``--prefix``, ``--zenoh-config``, ``--connect-timeout``, ``--log-level``."""
     g = p.add_argument_group("zenoh")
-    g.add_argument("--connect", metavar="ENDPOINT", required=required, action="append",
-                   help="router endpoint, e.g. tcp/127.0.0.1:7448 (repeatable)")
-    g.add_argument("--prefix", required=required, help="key prefix of the run, e.g. asf/1a2b3c")
+    need = " (required, unless a --spec names it)" if required else ""
+    g.add_argument("--connect", metavar="ENDPOINT", action="append",
+                   help=f"router endpoint, e.g. tcp/127.0.0.1:7448 (repeatable){need}")
+    g.add_argument("--prefix", help=f"key prefix of the run, e.g. asf/1a2b3c{need}")
     g.add_argument("--zenoh-config", metavar="FILE.json5", help="a Zenoh config file (JSON5)")
     g.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
                    help="keep trying to reach the router for this long (default 10 s)")
@@ -113,6 +114,10 @@ def client_config(args: argparse.Namespace, mode: str = "client") -> zenoh.Confi
 
 def open_bus(args: argparse.Namespace, component: str | None) -> "Bus":
     """Open the session (UserError naming --connect when the router cannot be reached)."""
+    if not args.connect:
+        raise UserError("--connect", "a router endpoint is required (or a --spec that names one)")
+    if not args.prefix:
+        raise UserError("--prefix", "the run's key prefix is required (or a --spec that names it)")
     prefix = check_prefix(args.prefix)
     conf = client_config(args)
     try:
