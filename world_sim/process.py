@@ -45,7 +45,7 @@ from fleet.safety.ledger import Ledger
 from fleet.safety.monitor import Violation, check_tick
 from fleet.mission.options import add_scenario_args, scenario_from_args
 from fleet.mission.scenario import Scenario
-from fleet.mission.results import SimResult, end_verdict
+from fleet.mission.results import SimResult, end_verdict, exit_status, percentile
 from fleet.mission.results import default_max_ticks
 from fleet.mission.configs import robot_configs
 from netem.settings import deterministic
@@ -63,13 +63,6 @@ GONE_GRACE_S = 0.5  # a vanished component aborts the run unless a stop message 
 
 class RunAborted(Exception):
     """The run cannot go on (a component vanished or stalled); the message says which."""
-
-
-def percentile(xs: list[float], q: float) -> float | None:
-    if not xs:
-        return None
-    s = sorted(xs)
-    return s[min(len(s) - 1, int(math.ceil(q * len(s))) - 1)]
 
 
 class WorldProcess:
@@ -407,7 +400,7 @@ class WorldProcess:
         return False
 
     def _execute(self, k: int) -> None:
-        res, grid = self.result, self.sc.grid
+        res = self.result
         cmds = self.cmds.get(k, {})
         decs = self.decisions.get(k, {})
         commands = {i: Input(cmds[i]) for i in self.roster if i in cmds and i in decs}
@@ -513,13 +506,6 @@ class WorldProcess:
         except Exception as exc:  # the router is gone: the summary still goes to stdout
             log.error("world: cannot publish the summary: %s", exc)
         return s
-
-
-def exit_status(summary: dict) -> int:
-    """The ``fleet sim`` statuses: 3 an invariant was violated, 0 all arrived, else 1."""
-    if summary["collisions"]:
-        return 3
-    return 0 if summary["all_arrived"] else 1
 
 
 def add_args(p: argparse.ArgumentParser) -> None:

@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from fleet.bench.common import map_file
+from fleet.mission.results import percentile
 from fleet.wire.errors import UserError
 from fleet.mission.scenario import Scenario, from_mapf, random_robots, validate
 
@@ -287,10 +288,10 @@ def aggregate(runs: list[dict]) -> list[dict]:
             "soc_ratio": _mean([r["soc_ratio"] for r in rs]),
             "avoidance_trajectories": _mean([r["avoidance_trajectories"] for r in rs]),
             "latency_median_ms": float(np.median(lat) * 1e3) if lat.size else None,
-            "latency_p99_ms": float(np.percentile(lat, 99) * 1e3) if lat.size else None,
+            "latency_p99_ms": 1e3 * percentile(lat, 0.99) if lat.size else None,
             "latency_samples": int(lat.size),
             "cpu_median_ms": float(np.median(cpu) * 1e3) if cpu.size else None,
-            "cpu_p99_ms": float(np.percentile(cpu, 99) * 1e3) if cpu.size else None,
+            "cpu_p99_ms": 1e3 * percentile(cpu, 0.99) if cpu.size else None,
             "robot_ticks_per_s": robot_ticks / max(1e-9, sum(r["wall_seconds"] for r in rs)),
             "violation_examples": [v for r in rs for v in r["violation_examples"]][:3],
         })

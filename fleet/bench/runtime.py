@@ -69,7 +69,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def sim_row(args: list[str], seed: int) -> dict:
     """``fleet sim`` on the same scenario: ticks/s and the per-tick time of all decisions."""
     import fleet.runtime.sim as sim_mod
-    from fleet.mission.results import default_max_ticks
+    from fleet.mission.results import default_max_ticks, percentile
     from fleet.mission.options import add_scenario_args, network_from_args, scenario_from_args
     p = argparse.ArgumentParser()
     add_scenario_args(p)
@@ -104,7 +104,7 @@ def sim_row(args: list[str], seed: int) -> dict:
     wall = time.perf_counter() - t0
     return {"ticks": res.ticks, "ticks_per_s": res.ticks / wall,
             "latency_median_ms": 1e3 * statistics.median(per_tick),
-            "latency_p99_ms": 1e3 * sorted(per_tick)[max(0, int(0.99 * len(per_tick)) - 1)],
+            "latency_p99_ms": 1e3 * percentile(per_tick, 0.99),
             "all_arrived": res.all_arrived, "collisions": len(res.violations),
             "scenario": sc, "commands": commands}
 

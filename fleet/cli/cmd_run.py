@@ -30,10 +30,9 @@ from fleet.wire.errors import UserError
 from fleet.mission.spec import RunSpec, write_spec
 from fleet.mission.options import add_scenario_args, network_from_args, scenario_from_args
 from fleet.cli.progress import Progress
-from fleet.mission.results import default_max_ticks
+from fleet.mission.results import default_max_ticks, exit_status
 from fleet.runtime.supervisor import ChildFailed, Supervisor
 from fleet.wire.zconfig import check_endpoint, free_port
-from world_sim.process import exit_status
 
 READY_TIMEOUT_S = 30.0
 STOP_WAIT_S = 1.0  # after Ctrl-C: how long the world may take to report its partial summary

@@ -2,6 +2,7 @@
 the benchmarks: the end-of-run verdict, the exit status, the summary and its text form."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from fleet.mission.scenario import Scenario
@@ -60,7 +61,7 @@ class SimResult:
     @property
     def exit_status(self) -> int:
         """0 all arrived safely, 1 not all arrived, 3 an invariant was violated."""
-        return 3 if self.violations else (0 if self.all_arrived else 1)
+        return exit_status({"collisions": len(self.violations), "all_arrived": self.all_arrived})
 
     @property
     def full_knowledge(self) -> float | None:
@@ -120,3 +121,20 @@ def print_summary(s: dict, out) -> None:
 def default_max_ticks(sc: Scenario) -> int:
     """A tick budget that scales with the map: generous for the paper's small maps."""
     return max(500, 4 * (sc.grid.width + sc.grid.height) * max(1, len(sc.robots)))
+
+
+def exit_status(summary: dict) -> int:
+    """The statuses of ``fleet sim`` and ``fleet run``: 3 an invariant was violated, 0 every robot
+    arrived, else 1 (2, bad input, never gets this far)."""
+    if summary["collisions"]:
+        return 3
+    return 0 if summary["all_arrived"] else 1
+
+
+def percentile(xs, q: float) -> float | None:
+    """The nearest-rank ``q`` quantile of ``xs`` (``None`` when empty): one definition of the p99
+    that every latency report uses."""
+    s = sorted(xs)
+    if not s:
+        return None
+    return float(s[min(len(s) - 1, max(0, math.ceil(q * len(s)) - 1))])

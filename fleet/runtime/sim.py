@@ -18,6 +18,7 @@ from fleet.safety.ledger import Ledger
 from fleet.safety.monitor import check_tick
 from fleet.mission.scenario import Scenario
 from netem.loss import LossNetwork
+from netem.settings import deterministic
 from robot_agent.grid import heading_angle
 from robot_agent.memory import REACH, TickNews
 from robot_agent.packet import Packet, encode_packet
@@ -66,9 +67,8 @@ class FleetSim:
             self.sink(key, msg if isinstance(msg, bytes) else protocol.encode(msg), self.tick)
 
     def _deterministic(self) -> bool:
-        specs = [self.net.default, *self.net.overrides.values()]
-        return self.shield == ALPHA and not self.halts and all(
-            s.drop in (0.0, 1.0) and s.ge is None and not s.duplicate and not s.jitter_s for s in specs)
+        """A repeated joint state proves a cycle only under shield alpha and deterministic loss."""
+        return self.shield == ALPHA and not self.halts and deterministic(self.net.describe())
 
     def _news(self, k: int) -> TickNews:
         """Tick(k)'s halted and rejoined robots; starts the rejoined robots' new controllers."""

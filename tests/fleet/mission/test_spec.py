@@ -95,3 +95,4 @@ def test_fleet_spec_writes_what_components_read(tmp_path, capsys) -> None:
     assert (spec.connect, spec.prefix) == (("tcp/127.0.0.1:7600",), "asf/site1")
     assert main(["spec", "--connect", "nope", "--prefix", "asf/x", "--out", str(out)]) == 2
     assert "--connect" in capsys.readouterr().err
+
