@@ -201,14 +201,19 @@ def cmd_run(args: argparse.Namespace) -> int:
         sig.restore()
         _forget_run(prefix)
         sup.cleanup()
-    if failure and not sig.caught:
+    return _report(summary, failure, sig.caught, sup.pids(), args)
+
+
+def _report(summary: dict | None, failure: str, caught: int, pids: dict, args: argparse.Namespace) -> int:
+    """Print the summary (text or ``--json``) and return the exit status, naming what went wrong."""
+    if failure and not caught:
         print(f"fleet: error: {failure}", file=sys.stderr)
         if summary is None:
             return 1
     if summary is None:
         print("fleet: interrupted before the world reported a summary", file=sys.stderr)
-        return 128 + (sig.caught or signal.SIGINT)
-    summary["pids"] = sup.pids()
+        return 128 + (caught or signal.SIGINT)
+    summary["pids"] = pids
     if args.record:
         summary["record"] = args.record
     if args.json:
@@ -221,9 +226,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     if summary.get("end", "").startswith("aborted"):
         print(f"fleet: error: world {summary['end']}", file=sys.stderr)
         return 1
-    if sig.caught and summary.get("end") == "stopped":
+    if caught and summary.get("end") == "stopped":
         print("fleet: interrupted", file=sys.stderr)
-        return 128 + sig.caught
+        return 128 + caught
     return exit_status(summary)
 
 
