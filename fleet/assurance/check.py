@@ -924,13 +924,13 @@ def check(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], 
     res.transitions, res.edges = transitions, len(succ)
     res.states, res.depth = len(keys_), max(depth)
     res.step_calls, res.memo_hits = model.step_calls, model.memo_hits
-    res.peak_mib = peak_rss_mib()
     res.goal_states = sum(goal)
     if res.violation is not None:  # the search ran in the BASE frame: report absolute ticks
         last_o = replay_trace(sc, opts, res.violation_trace)[-1]
         res.violation = last_o.violations[0] if last_o.violations else res.violation
     if opts.liveness and res.violation is None and res.complete:
         _liveness(res, model, keys_, succ_off, succ, goal, parent)
+    res.peak_mib = peak_rss_mib()  # after the liveness pass, which briefly holds the edge arrays
     return res
 
 

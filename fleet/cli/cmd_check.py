@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from fleet.assurance.check import (MUTANTS, SUITE_MAPS, SUITE_SMALL, CheckOptions, CheckResult, all_placements,
-                         check, format_trace, suite_scenario, write_counterexample)
+                                   check, format_trace, peak_rss_mib, suite_scenario, write_counterexample)
 from fleet.wire.errors import UserError
 from fleet.mission.scenario import Scenario, load_map_file, load_scenario, resolve_mapf_file
 from robot_agent.grid import GridMap
@@ -108,7 +108,8 @@ class _Progress:
 
     def __call__(self, states: int, frontier: int, depth: int) -> None:
         if self.enabled:
-            sys.stderr.write(f"\r  states {states}  frontier {frontier}  depth {depth}   ")
+            sys.stderr.write(f"\r  states {states}  frontier {frontier}  depth {depth}  "
+                             f"peak {peak_rss_mib():.0f} MiB   ")
             sys.stderr.flush()
             self.drawn = True
 
@@ -121,14 +122,14 @@ class _Progress:
 def _line(r: CheckResult) -> str:
     verdict = ("VIOLATION" if r.violation else "safe" if r.complete else "INCOMPLETE (bound hit)")
     live = (f"  cannot-reach-goal states {r.stuck_states}" if r.complete and not r.violation else "")
-    return (f"{r.name}: {verdict}  states {r.states}  transitions {r.transitions}  depth {r.depth}  "
+    return (f"{r.name}: {verdict}  states {r.states}  transitions {r.transitions}  edges {r.edges}  depth {r.depth}  "
             f"{r.seconds:.2f} s  {r.states_per_s:.0f} states/s  peak {r.peak_mib:.0f} MiB{live}")
 
 
 def cmd_check(args: argparse.Namespace) -> int:
     opts = _options(args)
     instances = _instances(args)
-    bar = _Progress(args.progress and not args.json)
+    bar = _Progress(args.progress)  # stderr: never mixed into --json's stdout
     results: list[CheckResult] = []
     t0 = time.perf_counter()
     worst = 0

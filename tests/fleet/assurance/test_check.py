@@ -82,6 +82,31 @@ def test_exact_count_2x2_alpha_strict():
     assert (r.states, r.transitions, r.depth) == (528, 2517, 8)
 
 
+def test_exact_count_2x2_beta_strict():
+    """Beta's random branches with equal results are expanded once, but each is still counted."""
+    r = check(suite_scenario("2x2", 2), CheckOptions(shield="beta", completeness="strict"))
+    assert (r.states, r.transitions, r.depth) == (4158, 28480, 11)
+    assert r.edges == 21856 < r.transitions  # distinct (state, successor) pairs
+
+
+def test_beta_liveness_counts_on_pocket():
+    """The vectorised backward search agrees with the earlier per-state one (same counts)."""
+    r = check(suite_scenario("pocket", 2), CheckOptions(shield="beta", completeness="strict"))
+    assert r.complete and r.violation is None
+    assert (r.states, r.transitions, r.goal_states, r.stuck_states) == (6616, 44240, 128, 492)
+    outs = replay_trace(r.model.sc, r.model.opts, r.stuck_trace)
+    assert not any(o.violations for o in outs)
+
+
+@pytest.mark.parametrize("rule,bound", [("strict", 10000), ("reach", 5000)])
+def test_beta_on_2x3_bounded(rule, bound):
+    """CI-sized beta check on 2x3 (the complete searches, about a million states and more, are
+    measured in docs/assurance.md): nothing reachable within the bound, status 1."""
+    r = check(suite_scenario("2x3", 2), CheckOptions(shield="beta", completeness=rule, max_states=bound))
+    assert r.violation is None and not r.complete and r.exit_status == 1
+    assert r.states == bound and r.transitions > r.edges >= bound - 1
+
+
 def _brute_force(sc, depth: int) -> set:
     """Every concrete joint state of alpha/strict within ``depth`` ticks, by plain nested loops
     (absolute ticks, no canonical forms, no memo), mirroring FleetSim.step_all."""
