@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import math
 import random
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from typing import TypeVar
 
 
 @dataclass(frozen=True)
@@ -132,3 +134,39 @@ class LossNetwork:
 
 def bernoulli(p: float) -> LinkSpec:
     return replace(LinkSpec(), drop=p)
+
+
+T = TypeVar("T")
+Row = tuple[int, int, int, str, int]  # (sender, receiver, copies, reason, late): one Delivery row
+
+
+def fan_out(net: LossNetwork, roster: Sequence[int], k: int, sent: Mapping[int, T | None],
+            unsent: Callable[[int], str] = lambda i: "withheld") -> tuple[list[Row], dict[int, dict[int, list[T]]]]:
+    """Step 5's broadcast of tick ``k`` through the loss model, written once for ``fleet sim`` and
+    the relay: one :meth:`LossNetwork.decide` per directed link in roster order (also for a robot
+    that sent nothing, so every link's seeded stream stays aligned), the Delivery rows, and the
+    surviving copies by arrival tick (``k + 1``, or later for a late packet the network keeps) and
+    receiver.  ``sent[i]`` is robot i's payload, ``None`` when it sent none (``unsent(i)`` says why).
+    """
+    rows: list[Row] = []
+    arrivals: dict[int, dict[int, list[T]]] = {}
+    for i in roster:
+        p = sent.get(i)
+        for j in roster:
+            if j == i:
+                continue
+            d = net.decide(i, j)
+            if p is None:
+                rows.append((i, j, 0, unsent(i), 0))
+                continue
+            if d.copies:
+                arrivals.setdefault(k + 1 + d.late, {}).setdefault(j, []).extend([p] * d.copies)
+            rows.append((i, j, d.copies, d.reason, d.late))
+    return rows, arrivals
+
+
+def merge_arrivals(pending: dict[int, dict[int, list[T]]], arrivals: dict[int, dict[int, list[T]]]) -> None:
+    """Add one tick's surviving copies to the queue of copies still to arrive (arrival order kept)."""
+    for t, by in arrivals.items():
+        for j, ps in by.items():
+            pending.setdefault(t, {}).setdefault(j, []).extend(ps)

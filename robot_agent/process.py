@@ -3,6 +3,8 @@
 ``python -m robot_agent --id I --connect ENDPOINT --prefix P [--scenario NAME_OR_FILE ...]``
 (also ``fleet robot``).  Every process loads the same scenario deterministically from the same
 options, so it knows the roster, the map and its own start and target without a handshake.
+Every decision below is made by the sans-IO :class:`robot_agent.node.RobotNode`; this module is
+only its Zenoh driver (subscriptions in, puts out, the clock, the log).
 
 Each tick k:
 
@@ -31,225 +33,58 @@ state before it starts tick k, exactly as ``fleet sim`` does.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import logging
 import queue
 import sys
 import time
-from collections import Counter
-from dataclasses import replace
 
-from fleet.wire import keys, protocol
 from fleet.wire.bus import (Bus, StopFlag, add_connection_args, die_with_parent, open_bus,
                              run_component, setup_logging)
 from fleet.wire.errors import UserError
 from fleet.mission.options import add_scenario_args, scenario_from_args
-from fleet.wire.records import decision_message
 from fleet.mission.configs import robot_configs
 from robot_agent.abstraction import State
-from robot_agent.memory import NO_NEWS, TickNews
-from robot_agent.packet import Packet, PacketError, decode_packet, encode_packet
-from robot_agent.rng import tick_rng
-from robot_agent.step import ALPHA, RobotConfig, RobotState, StepResult, step
+from robot_agent.node import Out, Received, RobotNode, RobotPhase, Shutdown
+from robot_agent.step import RobotConfig
 
 log = logging.getLogger("robot")
 POLL_S = 0.2  # how often a waiting loop looks at the stop flag
-REJECT_LOG_S = 1.0  # at most one summary line of rejected packets per this many seconds
-
-
-def state_digest(state: RobotState, pending: list[bytes], k: int | None = None) -> int:
-    """A stable 63-bit digest of the state and the pending packets at the start of tick ``k``.
-
-    Absolute ticks are removed as ``fleet sim``'s joint key removes them: the state's counters
-    are zeroed and every packet's tick (in the reach memory and pending) becomes its age
-    ``k - tick``, so a repeated digest means a repeated state.
-    """
-    k = state.tick if k is None else k
-
-    def canon(p: Packet) -> Packet:
-        return replace(p, tick=k - p.tick, seq=0)
-
-    pk: list[object] = []
-    for b in pending:
-        try:
-            pk.append(canon(decode_packet(b)))
-        except PacketError:
-            pk.append(b)
-    st = replace(state, tick=0, seq=0, memory=tuple((j, canon(p)) for j, p in state.memory))
-    text = repr((st, tuple(pk)))
-    return int.from_bytes(hashlib.blake2b(text.encode(), digest_size=8).digest(), "big") >> 1
-
-
-def decode_items(raw: list[bytes]) -> tuple[list[Packet | bytes], list[Packet]]:
-    """(what step() receives: each packet decoded, undecodable bytes kept in place for the core
-    to reject, the decoded packets alone for the Decision record)."""
-    items: list[Packet | bytes] = []
-    packets: list[Packet] = []
-    for b in raw:
-        try:
-            p = decode_packet(b)
-        except PacketError:
-            items.append(b)
-            continue
-        items.append(p)
-        packets.append(p)
-    return items, packets
-
-
-def tick_news(msg: protocol.Tick) -> TickNews:
-    """``Tick(k)``'s halted and rejoined robots as the core's :class:`TickNews` (section 3b)."""
-    return TickNews(tuple((int(r), int(kh)) for r, kh in msg.halted),
-                    tuple((int(r), int(kr), (int(x), int(y))) for r, kr, x, y in msg.rejoined))
 
 
 class RobotProcess:
-    """The event loop of one robot: subscriptions feed one queue; the main thread steps."""
+    """The Zenoh driver of one :class:`robot_agent.node.RobotNode`: it only moves bytes.
+
+    Subscriptions enqueue ``Received`` events; the main thread hands each to the node with the
+    monotonic clock and puts every message the node returns, then writes its log lines.
+    """
 
     def __init__(self, bus: Bus, cfg: RobotConfig, start: State, seed: int, realtime: bool,
                  stop: StopFlag) -> None:
-        self.bus, self.cfg, self.seed, self.realtime, self.stop = bus, cfg, seed, realtime, stop
-        self.me = cfg.robot_id
-        self.state = RobotState.initial(*start)
+        self.bus, self.stop = bus, stop
+        self.node = RobotNode(cfg, start, seed, realtime)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
-        self.sensed: dict[int, State] = {}
-        self.finals: set[int] = set()
-        self.pending: list[bytes] = []
-        self.news: dict[int, TickNews] = {}
-        self.latest_tick = -1
-        self.next_tick = 0
-        self.awaiting: tuple[int, StepResult] | None = None
-        self.rejected = 0
-        self.reject_reasons: Counter[str] = Counter()  # since the last summary line
-        self.reject_logged = -float("inf")
-        self.withheld = 0
-        self.stopped = False
-        me = self.me
-        self.k_decision = keys.robot_key(keys.DECISION, me)
-        self.k_cmd = keys.robot_key(keys.COMMAND, me)
-        self.k_packet = keys.robot_key(keys.PACKET, me)
-        self.k_withheld = keys.robot_key(keys.WITHHELD, me)
-        self.k_digest = keys.robot_key(keys.DIGEST, me)
-        for k in (self.k_decision, self.k_cmd, self.k_packet, self.k_withheld):
-            bus.publisher(k)
-        if cfg.shield == ALPHA:
-            bus.publisher(self.k_digest)
-        put = self.q.put
-        bus.subscribe(keys.POSES, lambda k, b: put(("poses", b)))
-        bus.subscribe(keys.robot_key(keys.DELIVERED, me), lambda k, b: put(("inbox", b)))
-        bus.subscribe(keys.CONTROL, lambda k, b: put(("control", b)))
-        bus.subscribe(keys.TICK, lambda k, b: put(("tick", b)))
+        for key in self.node.publications():
+            bus.publisher(key)
+        for key, source in self.node.subscriptions().items():
+            bus.subscribe(key, lambda k, b, s=source: self.q.put(Received(s, b)))
         bus.announce()
 
-    # -- events -------------------------------------------------------------------------
-    def _on(self, kind: str, data: bytes) -> None:
-        try:
-            msg = protocol.decode(data)
-        except protocol.MessageError as exc:
-            log.warning("robot %d: undecodable %s message: %s", self.me, kind, exc)
-            return
-        if kind == "poses" and isinstance(msg, protocol.Poses):
-            for row in msg.poses:
-                if row[0] == self.me:
-                    self.sensed[msg.tick] = ((row[4], row[5]), row[6])
-                    break
-            else:
-                log.error("robot %d: no pose for me in Poses(%d)", self.me, msg.tick)
-        elif kind == "inbox" and isinstance(msg, protocol.Inbox):
-            self.pending.extend(msg.packets)
-            if msg.final:
-                self.finals.add(msg.tick)
-                if self.cfg.shield == ALPHA and not self.realtime:
-                    d = state_digest(self.state, self.pending, msg.tick + 1)
-                    self.bus.put(self.k_digest, protocol.encode(protocol.Digest(msg.tick + 1, self.me, d)))
-        elif kind == "tick" and isinstance(msg, protocol.Tick):
-            self.latest_tick = max(self.latest_tick, msg.tick)
-            if msg.halted or msg.rejoined:
-                self.news[msg.tick] = tick_news(msg)
-        elif kind == "control" and isinstance(msg, protocol.Control):
-            if msg.command == "stop":
-                self.stopped = True
-
-    # -- the loop -------------------------------------------------------------------------
     def run(self) -> int:
-        while not (self.stop.is_set() or self.stopped):
+        """Feed events to the node until a stop message or a signal; then flush its summary."""
+        while not (self.stop.is_set() or self.node.phase is RobotPhase.STOPPED):
             try:
-                kind, data = self.q.get(timeout=POLL_S)
+                event = self.q.get(timeout=POLL_S)
             except queue.Empty:
                 continue
-            self._on(kind, data)
-            self._advance()
-        self._log_rejections(force=True)
-        log.info("robot %d: stopped at tick %d (%d packets rejected, %d withheld)", self.me,
-                 self.next_tick, self.rejected, self.withheld)
+            self._emit(self.node.handle(event, time.monotonic()))
+        self._emit(self.node.handle(Shutdown(), time.monotonic()))
         return 0
 
-    def _advance(self) -> None:
-        if self.awaiting is not None:
-            k, res = self.awaiting
-            end = self.sensed.get(k + 1)
-            if end is None:
-                return
-            self._announce(k, res, end)
-        k = self.next_tick
-        if self.latest_tick < k:
-            return  # the world has not started tick k
-        if self.realtime:
-            k = self.latest_tick  # a robot that fell behind joins the current tick
-            sensed = self.sensed.get(k) or self.sensed.get(max(self.sensed, default=-1))
-            if sensed is None:
-                return
-        else:
-            sensed = self.sensed.get(k)
-            if sensed is None or (k > 0 and k - 1 not in self.finals):
-                return
-        self._step(k, sensed)
-
-    def _step(self, k: int, sensed: State) -> None:
-        cfg = self.cfg
-        items, packets = decode_items(self.pending)
-        self.pending = []
-        self.finals.discard(k - 1)
-        # skipped ticks (realtime): no packet of tick k-1 went out, so nothing is announced for k
-        st = self.state if self.state.tick == k else replace(self.state, tick=k, announced=None)
-        news = self.news.pop(k, NO_NEWS)
-        res = step(cfg, st, items, sensed, tick_rng(self.seed, self.me, k), news)
-        if res.rejected:
-            self.rejected += len(res.rejected)
-            self.reject_reasons.update(why.split(":", 1)[0] for _, why in res.rejected)
-            self._log_rejections()
-        self.bus.put(self.k_decision, protocol.encode(decision_message(k, self.me, sensed, res, packets)))
-        self.bus.put(self.k_cmd, protocol.encode(protocol.Command(k, self.me, int(res.applied))))
-        self.awaiting = (k, res)
-        for t in [t for t in self.sensed if t < k]:
-            del self.sensed[t]
-        for t in [t for t in self.news if t < k]:
-            del self.news[t]
-
-    def _log_rejections(self, force: bool = False) -> None:
-        """One summary line of the packets rejected since the last one, at most once a second."""
-        if not self.reject_reasons:
-            return
-        now = time.monotonic()
-        if not force and now - self.reject_logged < REJECT_LOG_S:
-            return
-        self.reject_logged = now
-        what = ", ".join(f"{why} {n}" for why, n in sorted(self.reject_reasons.items()))
-        log.info("robot %d: %d packets rejected (%s); %d in all", self.me,
-                 sum(self.reject_reasons.values()), what, self.rejected)
-        self.reject_reasons.clear()
-
-    def _announce(self, k: int, res: StepResult, end: State) -> None:
-        """Step 5: broadcast the packet only when the world carried out the predicted motion."""
-        if end == res.state.state:
-            self.bus.put(self.k_packet, encode_packet(res.packet))
-        else:
-            self.withheld += 1
-            why = f"world reports {end}, expected {res.state.state}"
-            log.info("robot %d tick %d: packet withheld: %s", self.me, k, why)
-            self.bus.put(self.k_withheld, protocol.encode(protocol.Withheld(k, self.me, why)))
-        self.state = res.state
-        self.awaiting = None
-        self.next_tick = k + 1
+    def _emit(self, out: list[Out]) -> None:
+        for key, payload in out:
+            self.bus.put(key, payload)
+        for level, text in self.node.take_log():
+            log.log(level, text)
 
 
 def add_args(p: argparse.ArgumentParser) -> None:

@@ -25,7 +25,7 @@ def lint(cwd: Path) -> subprocess.CompletedProcess:
 def test_the_import_contracts_are_kept() -> None:
     r = lint(ROOT)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "2 kept, 0 broken" in r.stdout
+    assert "3 kept, 0 broken" in r.stdout
 
 
 def test_a_node_importing_a_cli_module_breaks_the_layers(tmp_path: Path) -> None:

@@ -17,7 +17,7 @@ from fleet.mission.results import Fault, SimResult, end_verdict
 from fleet.safety.ledger import Ledger
 from fleet.safety.monitor import check_tick
 from fleet.mission.scenario import Scenario
-from netem.loss import LossNetwork
+from netem.loss import LossNetwork, fan_out, merge_arrivals
 from netem.settings import deterministic
 from robot_agent.grid import heading_angle
 from robot_agent.memory import REACH, TickNews
@@ -144,32 +144,19 @@ class FleetSim:
                 res.arrival_tick[i] = None
 
     def _deliver(self, k: int, sent: dict[int, Packet]) -> None:
-        """Step 5 through the loss model: one decision per directed link, as the relay does."""
-        rows = []
-        res, decide, pending, roster = self.result, self.net.decide, self.pending, self.sc.roster
-        sent_n = dropped = late = 0
-        for i in roster:
-            p = sent.get(i)
-            if p is not None and self.sink is not None:
-                self._emit(keys.robot_key(keys.PACKET, i), encode_packet(p))
-            gone = "halted" if i in res.halted else "withheld"
-            for j in roster:
-                if j == i:
-                    continue
-                d = decide(i, j)
-                if p is None:
-                    rows.append((i, j, 0, gone, 0))
-                    continue
-                sent_n += 1
-                if d.copies:
-                    pending.setdefault(k + 1 + d.late, {}).setdefault(j, []).extend([p] * d.copies)
-                else:
-                    dropped += 1
-                late += d.reason == "late"
-                rows.append((i, j, d.copies, d.reason, d.late))
-        res.packets_sent += sent_n
-        res.packets_dropped += dropped
-        res.packets_late += late
+        """Step 5 through the loss model (:func:`netem.loss.fan_out`, as the relay does)."""
+        res = self.result
+        if self.sink is not None:
+            for i in self.sc.roster:
+                if i in sent:
+                    self._emit(keys.robot_key(keys.PACKET, i), encode_packet(sent[i]))
+        rows, arrivals = fan_out(self.net, self.sc.roster, k, sent,
+                                 lambda i: "halted" if i in res.halted else "withheld")
+        merge_arrivals(self.pending, arrivals)
+        offered = [r for r in rows if r[3] not in ("halted", "withheld")]
+        res.packets_sent += len(offered)
+        res.packets_dropped += sum(r[2] == 0 for r in offered)
+        res.packets_late += sum(r[3] == "late" for r in offered)
         self._emit(keys.DELIVERY, protocol.Delivery(k, tuple(rows)))
 
     def _poses(self) -> protocol.Poses:

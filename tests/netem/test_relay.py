@@ -1,10 +1,11 @@
 """The relay process alone: a router and ``python -m netem``, with the test playing the robots.
 
-Checks the lock-step handshake (one final ``Inbox`` per receiver, then ``Delivery``), that the
-relay's decisions are those of a local :class:`netem.loss.LossNetwork` with the same seed (the
-``fleet sim`` model), withheld packets, malformed packets, and live changes with
-``fleet netem set/show`` taking effect at a tick boundary.  The late-delivery queue of the
-``reach`` rule is checked in memory: a :class:`netem.relay.Relay` driven through a fake bus.
+The process is the Zenoh driver of :class:`netem.node.RelayNode`, whose decisions (late copies
+under ``reach``, realtime timers, malformed packets, staged settings) are tested in memory in
+test_node.py.  Here: the lock-step handshake over Zenoh (one final ``Inbox`` per receiver, then
+``Delivery``) with the decisions of a local :class:`netem.loss.LossNetwork` with the same seed
+(the ``fleet sim`` model), withheld and malformed packets, and live changes with ``fleet netem
+set/show`` (the queryables) taking effect at a tick boundary.
 """
 from __future__ import annotations
 
@@ -15,14 +16,10 @@ import sys
 import pytest
 
 from fleet.wire import keys, protocol
-from fleet.wire.bus import StopFlag
 from tap import Tap, fleet_argv, new_prefix, processes_mentioning
 from fleet.wire.zconfig import free_port
 from netem.loss import LinkSpec, LossNetwork
-from netem.relay import Relay
-from robot_agent.packet import Packet, decode_packet, encode_packet
-
-from fakes import FakeBus
+from robot_agent.packet import Packet, encode_packet
 
 ROSTER = (1, 2, 3)
 GUARD_S = 30.0
@@ -96,14 +93,6 @@ def test_lockstep_deliveries_follow_the_seeded_loss_model(relay) -> None:
     assert tap.of(protocol.NetemState)[0].tick == 0  # the settings in force, from the first tick
 
 
-def test_a_malformed_packet_is_forwarded_and_does_not_stall_the_tick(relay) -> None:
-    tap, _, _ = relay
-    send_tick(tap, 0, garbage=(3,))
-    assert tap.wait_for(lambda t: deliveries(t, 0), GUARD_S)
-    send_tick(tap, 1)
-    assert tap.wait_for(lambda t: deliveries(t, 1), GUARD_S)
-
-
 def test_fleet_netem_set_and_show_change_a_link_at_the_next_tick(relay) -> None:
     tap, ep, prefix = relay
     send_tick(tap, 0)
@@ -138,57 +127,3 @@ def test_fleet_netem_set_and_show_change_a_link_at_the_next_tick(relay) -> None:
     assert tap.wait_for(lambda t: deliveries(t, 4), GUARD_S)
     rows = {(i, j): c for i, j, c, _, _ in deliveries(tap, 4)[0].links}
     assert rows[(2, 1)] == 0 and all(c >= 1 for (i, j), c in rows.items() if (i, j) != (2, 1))
-
-
-def drive_relay(keep_late: bool, ticks: int) -> tuple[FakeBus, LossNetwork]:
-    """A lock-step relay (delay 0.8 s + jitter 0.4 s, 1 s ticks) fed ``ticks`` ticks of packets."""
-    net = LossNetwork(11, LinkSpec(0.1, None, 0.8, 0.4, 0.2), deadline_s=1.0, keep_late=keep_late)
-    bus = FakeBus()
-    relay = Relay(bus, ROSTER, net, False, StopFlag())
-    for k in range(ticks):
-        for i in ROSTER:
-            if (i, k) == (2, 4):
-                relay._on("withheld", "2", protocol.encode(protocol.Withheld(k, 2, "test")))
-            else:
-                relay._on("packet", str(i), encode_packet(packet(i, k)))
-    return bus, LossNetwork(11, LinkSpec(0.1, None, 0.8, 0.4, 0.2), deadline_s=1.0, keep_late=keep_late)
-
-
-@pytest.mark.parametrize("keep_late", [True, False], ids=["reach", "strict"])
-def test_late_copies_are_queued_for_the_inbox_of_their_arrival_tick(keep_late: bool) -> None:
-    """Reach: a copy ``late`` ticks late is sent in the final Inbox(k + late), after the copies
-    queued earlier and before that tick's own, exactly as fleet sim's ``pending``; strict: lost."""
-    ticks = 8
-    bus, ref = drive_relay(keep_late, ticks)
-    pending: dict[int, dict[int, list[bytes]]] = {}
-    late_rows = 0
-    for k in range(ticks):
-        expect = []
-        for i in ROSTER:
-            for j in ROSTER:
-                if j == i:
-                    continue
-                d = ref.decide(i, j)
-                if (i, k) == (2, 4):
-                    expect.append((i, j, 0, "withheld", 0))
-                    continue
-                expect.append((i, j, d.copies, d.reason, d.late))
-                late_rows += d.reason == "late"
-                if d.copies:
-                    pending.setdefault(k + 1 + d.late, {}).setdefault(j, []).extend(
-                        [encode_packet(packet(i, k))] * d.copies)
-        [delivery] = [d for d in bus.of(protocol.Delivery) if d.tick == k]
-        assert list(delivery.links) == expect
-        due = pending.pop(k + 1, {})
-        for j in ROSTER:
-            [inbox] = [m for m in bus.of(protocol.Inbox, keys.robot_key(keys.DELIVERED, j)) if m.tick == k]
-            assert inbox.final and list(inbox.packets) == due.get(j, [])
-    assert late_rows > 0
-    late = [r for d in bus.of(protocol.Delivery) for r in d.links if r[3] == "late"]
-    sent_at = [(m.tick, decode_packet(p).tick) for m in bus.of(protocol.Inbox) for p in m.packets]
-    if keep_late:  # kept, and some copies really arrive after the next tick
-        assert all(r[2] > 0 and r[4] >= 1 for r in late)
-        assert any(inbox_tick > tick for inbox_tick, tick in sent_at)
-    else:  # lost: every delivered copy is of the inbox's own tick
-        assert all(r[2] == 0 for r in late)
-        assert all(inbox_tick == tick for inbox_tick, tick in sent_at)

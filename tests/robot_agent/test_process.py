@@ -1,10 +1,11 @@
 """One robot process alone (``python -m robot_agent``) with the test playing the world and relay.
 
-Its decisions and packets must be those of the pure :func:`robot_agent.step.step` on the same
-inputs, under either completeness rule (``strict``: the core assembles the inbox; ``reach``: the
-raw delivered list and the ``Tick``'s news); duplicated/stale/future/malformed/unknown packets are
-rejected, counted and survived (summarised in the log, not one line each); a packet is withheld when the world reports a pose other than the predicted one; SIGTERM ends it
-cleanly (exit 0, liveliness token gone).
+The process is the Zenoh driver of :class:`robot_agent.node.RobotNode` (whose decisions are
+tested in memory in test_node.py): what it publishes must be what the node returns for the same
+messages and what the pure :func:`robot_agent.step.step` decides, under either completeness rule;
+bad packets are survived and summarised in the log (one line, not one per packet); a packet is
+withheld when the world reports a pose other than the predicted one; SIGTERM ends it cleanly
+(exit 0, liveliness token gone).
 """
 from __future__ import annotations
 
@@ -22,8 +23,8 @@ from tap import Tap, fleet_argv, new_prefix, processes_mentioning
 from fleet.wire.zconfig import free_port
 from robot_agent.grid import heading_angle
 from robot_agent.memory import TickNews
-from robot_agent.packet import Packet, encode_packet
-from robot_agent.process import decode_items
+from robot_agent.packet import Packet, decode_packet, encode_packet
+from robot_agent.node import Received, RobotNode, Source, decode_items
 from robot_agent.rng import tick_rng
 from robot_agent.step import RobotState, step
 
@@ -57,6 +58,24 @@ def robot1(request):
     assert processes_mentioning(prefix) == []
 
 
+class Mirror:
+    """Puts on the tap and hands the same bytes to an in-memory :class:`RobotNode`."""
+
+    SOURCES = {keys.POSES: Source.POSES, keys.TICK: Source.TICK,
+               keys.robot_key(keys.DELIVERED, 1): Source.INBOX}
+
+    def __init__(self, tap: Tap, node: RobotNode) -> None:
+        self.tap, self.node, self.out = tap, node, []
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.tap.put(key, payload)
+        self.out += self.node.handle(Received(self.SOURCES[key], payload), 0.0)
+
+    def decoded(self, suffix: str) -> list:
+        return [decode_packet(b) if k.endswith("/packet") else protocol.decode(b)
+                for k, b in self.out if k.endswith(suffix)]
+
+
 def poses(k: int, states: dict) -> bytes:
     rows = []
     for i, (cell, h) in states.items():
@@ -65,7 +84,7 @@ def poses(k: int, states: dict) -> bytes:
     return protocol.encode(protocol.Poses(k, tuple(rows)))
 
 
-def start_tick(tap: Tap, k: int, states: dict) -> None:
+def start_tick(tap: Tap | Mirror, k: int, states: dict) -> None:
     tap.put(keys.POSES, poses(k, states))
     tap.put(keys.TICK, protocol.encode(protocol.Tick(k)))
 
@@ -79,9 +98,10 @@ def test_robot_process_runs_the_pure_step_and_survives_bad_packets(robot1) -> No
     cfg = robot_configs(SC, "beta", rule)[1]
     states = {r.robot_id: (r.start, r.heading) for r in SC.robots}
     st = RobotState.initial(*states[1])
+    mirror = Mirror(tap, RobotNode(cfg, states[1], 0, False))
 
     # tick 0: no inbox; the decision and command are step()'s
-    start_tick(tap, 0, states)
+    start_tick(mirror, 0, states)
     assert tap.wait_for(lambda t: decisions(t, 0) and t.of(protocol.Command), GUARD_S)
     res = step(cfg, st, [], st.state, tick_rng(0, 1, 0))
     assert decisions(tap, 0) == [decision_message(0, 1, st.state, res, [])]
@@ -90,7 +110,7 @@ def test_robot_process_runs_the_pure_step_and_survives_bad_packets(robot1) -> No
 
     # the world reports the predicted pose: the packet goes out
     states[1] = res.state.state
-    tap.put(keys.POSES, poses(1, states))
+    mirror.put(keys.POSES, poses(1, states))
     assert tap.wait_for(lambda t: t.of(Packet), GUARD_S)
     assert tap.of(Packet) == [res.packet]
 
@@ -101,30 +121,27 @@ def test_robot_process_runs_the_pure_step_and_survives_bad_packets(robot1) -> No
     stale = Packet(2, 5, 6, states[2][0], states[2][1], states[2][0])
     unknown = Packet(9, 0, 1, (1, 1), 0, (1, 1))
     items = [encode_packet(p) for p in (p2, p3, p3, stale, unknown)] + [b"\x93garbage"]
-    tap.put(keys.robot_key(keys.DELIVERED, 1), protocol.encode(protocol.Inbox(0, 1, tuple(items), True)))
+    mirror.put(keys.robot_key(keys.DELIVERED, 1), protocol.encode(protocol.Inbox(0, 1, tuple(items), True)))
     c2 = states[2][0]
-    tap.put(keys.TICK, protocol.encode(protocol.Tick(1, 0.0, (), ((2, 1, c2[0], c2[1]),))))
+    mirror.put(keys.TICK, protocol.encode(protocol.Tick(1, 0.0, (), ((2, 1, c2[0], c2[1]),))))
     assert tap.wait_for(lambda t: decisions(t, 1), GUARD_S)
     given, packets = decode_items(items)
-    assert len(packets) == 5
-    news = TickNews((), ((2, 1, c2),))
-    res1 = step(cfg, res.state, given, res.state.state, tick_rng(0, 1, 1), news)
+    res1 = step(cfg, res.state, given, res.state.state, tick_rng(0, 1, 1), TickNews((), ((2, 1, c2),)))
     assert decisions(tap, 1) == [decision_message(1, 1, res.state.state, res1, packets)]
-    d1 = decisions(tap, 1)[0]
-    assert d1.received == ((2, 0), (3, 0), (3, 0), (2, 5), (9, 0))
-    if rule == "strict":
-        assert d1.inbox == (2,) and d1.dropout and d1.rejected == 4  # duplicated, stale, unknown, malformed
-    else:
-        assert d1.inbox == (2, 3) and d1.rejected == 3  # an identical duplicate is harmless
-        assert dict(res1.state.memory)[2].seq == -1  # the rejoin's virtual packet replaced p2
+    assert decisions(tap, 1)[0].received == ((2, 0), (3, 0), (3, 0), (2, 5), (9, 0))
 
     # the world reports a pose other than the predicted one: the packet is withheld
     cell, h = res1.state.state
     states[1] = (cell, (h + 1) % 4)
-    tap.put(keys.POSES, poses(2, states))
+    mirror.put(keys.POSES, poses(2, states))
     assert tap.wait_for(lambda t: t.of(protocol.Withheld), GUARD_S)
     assert tap.of(protocol.Withheld)[0].tick == 1 and len(tap.of(Packet)) == 1
     assert robot.poll() is None
+    # the driver published exactly what the in-memory node returns for the same messages
+    assert tap.of(protocol.Decision, "robot/1/decision") == mirror.decoded("/decision")
+    assert tap.of(protocol.Command) == mirror.decoded("/cmd")
+    assert tap.of(Packet) == mirror.decoded("/packet")
+    assert tap.of(protocol.Withheld) == mirror.decoded("/withheld")
 
     robot.send_signal(signal.SIGTERM)
     assert robot.wait(timeout=GUARD_S) == 0

@@ -1,0 +1,305 @@
+"""The robot node's sans-IO core: every decision of one robot process, with no I/O and no clock.
+
+What: :class:`RobotNode` turns the messages one robot receives (the world's ``Poses`` and
+``Tick``, the relay's ``Inbox`` on ``robot/I/delivered``, ``Control``) into the messages it sends
+(``Decision``, ``Command``, then its packet or a ``Withheld`` notice, and under shield alpha a
+``Digest``): ``handle(event, now) -> list[Out]``, each :class:`Out` a relative key and its bytes.
+The node is always in one :class:`RobotPhase`; log lines are returned as data
+(:meth:`RobotNode.take_log`), and ``now`` is only used to rate-limit the rejection summary.
+
+Why: as h11 does for HTTP, the decisions live apart from the transport, so they are tested in
+memory with plain events, and the Zenoh driver (:mod:`robot_agent.process`) is a thin loop that
+moves bytes between the bus and this core.  The five-step loop itself is still the pure
+:func:`robot_agent.step.step`; this module schedules it (lock-step or realtime, docs/runtime.md)
+and frames its inputs and outputs.
+"""
+from __future__ import annotations
+
+import enum
+import hashlib
+from collections import Counter
+from dataclasses import dataclass, replace
+from typing import NamedTuple
+
+from fleet.wire import keys, protocol
+from fleet.wire.records import decision_message
+from robot_agent.abstraction import State
+from robot_agent.memory import NO_NEWS, TickNews
+from robot_agent.packet import Packet, PacketError, decode_packet, encode_packet
+from robot_agent.rng import tick_rng
+from robot_agent.step import ALPHA, RobotConfig, RobotState, StepResult, step
+
+REJECT_LOG_S = 1.0  # at most one summary line of rejected packets per this many seconds
+INFO, WARNING, ERROR = 20, 30, 40  # the numeric levels of the logging module
+
+
+class Source(enum.Enum):
+    """Which subscription a received message came from."""
+
+    POSES = "poses"
+    INBOX = "inbox"
+    TICK = "tick"
+    CONTROL = "control"
+
+
+class RobotPhase(enum.Enum):
+    """Where the robot is in its loop."""
+
+    WAITING_FOR_TICK = "waiting for tick"        # needs Tick(k), Poses(k) (+ final inbox k-1)
+    STEPPED_AWAITING_MOTION = "awaiting motion"  # stepped tick k, needs Poses(k+1) to announce
+    STOPPED = "stopped"                          # a stop message came: nothing more is decided
+
+
+@dataclass(frozen=True)
+class Received:
+    """A message's bytes as they came off one subscription."""
+
+    source: Source
+    payload: bytes
+
+
+@dataclass(frozen=True)
+class Shutdown:
+    """The driver is ending (stop message or signal): flush the summary lines."""
+
+
+class Out(NamedTuple):
+    """One message to put: a key relative to the run's prefix and its encoded payload."""
+
+    key: str
+    payload: bytes
+
+
+class LogLine(NamedTuple):
+    """One line for the driver's log (``level`` as in :mod:`logging`)."""
+
+    level: int
+    text: str
+
+
+def state_digest(state: RobotState, pending: list[bytes], k: int | None = None) -> int:
+    """A stable 63-bit digest of the state and the pending packets at the start of tick ``k``.
+
+    Absolute ticks are removed as ``fleet sim``'s joint key removes them: the state's counters
+    are zeroed and every packet's tick (in the reach memory and pending) becomes its age
+    ``k - tick``, so a repeated digest means a repeated state.
+    """
+    k = state.tick if k is None else k
+
+    def canon(p: Packet) -> Packet:
+        return replace(p, tick=k - p.tick, seq=0)
+
+    pk: list[object] = []
+    for b in pending:
+        try:
+            pk.append(canon(decode_packet(b)))
+        except PacketError:
+            pk.append(b)
+    st = replace(state, tick=0, seq=0, memory=tuple((j, canon(p)) for j, p in state.memory))
+    text = repr((st, tuple(pk)))
+    return int.from_bytes(hashlib.blake2b(text.encode(), digest_size=8).digest(), "big") >> 1
+
+
+def decode_items(raw: list[bytes]) -> tuple[list[Packet | bytes], list[Packet]]:
+    """(what step() receives: each packet decoded, undecodable bytes kept in place for the core
+    to reject, the decoded packets alone for the Decision record)."""
+    items: list[Packet | bytes] = []
+    packets: list[Packet] = []
+    for b in raw:
+        try:
+            p = decode_packet(b)
+        except PacketError:
+            items.append(b)
+            continue
+        items.append(p)
+        packets.append(p)
+    return items, packets
+
+
+def tick_news(msg: protocol.Tick) -> TickNews:
+    """``Tick(k)``'s halted and rejoined robots as the core's :class:`TickNews` (section 3b)."""
+    return TickNews(tuple((int(r), int(kh)) for r, kh in msg.halted),
+                    tuple((int(r), int(kr), (int(x), int(y))) for r, kr, x, y in msg.rejoined))
+
+
+class RobotNode:
+    """One robot's decisions between messages: when to step, what to send, what to withhold."""
+
+    def __init__(self, cfg: RobotConfig, start: State, seed: int, realtime: bool) -> None:
+        self.cfg, self.seed, self.realtime = cfg, seed, realtime
+        self.me = me = cfg.robot_id
+        self.phase = RobotPhase.WAITING_FOR_TICK
+        self.state = RobotState.initial(*start)
+        self.sensed: dict[int, State] = {}       # tick -> my pose the world reported
+        self.finals: set[int] = set()            # ticks whose final inbox came (lock-step)
+        self.pending: list[bytes] = []           # delivered since the last step
+        self.news: dict[int, TickNews] = {}      # tick -> its halted/rejoined robots
+        self.latest_tick = -1                    # the newest Tick the world started
+        self.next_tick = 0
+        self.awaiting: tuple[int, StepResult] | None = None  # set in STEPPED_AWAITING_MOTION
+        self.rejected = self.withheld = 0
+        self.reject_reasons: Counter[str] = Counter()  # since the last summary line
+        self.reject_logged = -float("inf")
+        self._log: list[LogLine] = []
+        self.k_decision = keys.robot_key(keys.DECISION, me)
+        self.k_cmd = keys.robot_key(keys.COMMAND, me)
+        self.k_packet = keys.robot_key(keys.PACKET, me)
+        self.k_withheld = keys.robot_key(keys.WITHHELD, me)
+        self.k_digest = keys.robot_key(keys.DIGEST, me)
+
+    # -- what the driver wires up -----------------------------------------------------------
+    def subscriptions(self) -> dict[str, Source]:
+        """The keys to subscribe to, each with the source its messages are tagged with."""
+        return {keys.POSES: Source.POSES, keys.robot_key(keys.DELIVERED, self.me): Source.INBOX,
+                keys.CONTROL: Source.CONTROL, keys.TICK: Source.TICK}
+
+    def publications(self) -> list[str]:
+        """The keys this node may put on (declared up front by the driver)."""
+        out = [self.k_decision, self.k_cmd, self.k_packet, self.k_withheld]
+        return out + [self.k_digest] if self.cfg.shield == ALPHA else out
+
+    def take_log(self) -> list[LogLine]:
+        """The log lines decided since the last call (the driver writes them)."""
+        lines, self._log = self._log, []
+        return lines
+
+    # -- events -------------------------------------------------------------------------------
+    def handle(self, event: Received | Shutdown, now: float) -> list[Out]:
+        """Take one event at monotonic time ``now``; return the messages to put, in order."""
+        if isinstance(event, Shutdown):
+            self.phase = RobotPhase.STOPPED
+            self._log_rejections(now, force=True)
+            self._say(INFO, f"robot {self.me}: stopped at tick {self.next_tick} ({self.rejected} "
+                            f"packets rejected, {self.withheld} withheld)")
+            return []
+        if self.phase is RobotPhase.STOPPED:
+            return []
+        out = self._on(event)
+        if self.phase is not RobotPhase.STOPPED:
+            out += self._advance(now)
+        return out
+
+    def _say(self, level: int, text: str) -> None:
+        self._log.append(LogLine(level, text))
+
+    def _on(self, ev: Received) -> list[Out]:
+        """Record what one message says; only a final inbox under alpha answers at once."""
+        try:
+            msg = protocol.decode(ev.payload)
+        except protocol.MessageError as exc:
+            self._say(WARNING, f"robot {self.me}: undecodable {ev.source.value} message: {exc}")
+            return []
+        if ev.source is Source.POSES and isinstance(msg, protocol.Poses):
+            self._on_poses(msg)
+        elif ev.source is Source.INBOX and isinstance(msg, protocol.Inbox):
+            return self._on_inbox(msg)
+        elif ev.source is Source.TICK and isinstance(msg, protocol.Tick):
+            self.latest_tick = max(self.latest_tick, msg.tick)
+            if msg.halted or msg.rejoined:
+                self.news[msg.tick] = tick_news(msg)
+        elif ev.source is Source.CONTROL and isinstance(msg, protocol.Control):
+            if msg.command == "stop":
+                self.phase = RobotPhase.STOPPED
+        return []
+
+    def _on_poses(self, msg: protocol.Poses) -> None:
+        for row in msg.poses:
+            if row[0] == self.me:
+                self.sensed[msg.tick] = ((row[4], row[5]), row[6])
+                return
+        self._say(ERROR, f"robot {self.me}: no pose for me in Poses({msg.tick})")
+
+    def _on_inbox(self, msg: protocol.Inbox) -> list[Out]:
+        """Queue the packets; under lock-step alpha a final inbox completes tick k+1's digest."""
+        self.pending.extend(msg.packets)
+        if not msg.final:
+            return []
+        self.finals.add(msg.tick)
+        if self.cfg.shield != ALPHA or self.realtime:
+            return []
+        d = state_digest(self.state, self.pending, msg.tick + 1)
+        return [Out(self.k_digest, protocol.encode(protocol.Digest(msg.tick + 1, self.me, d)))]
+
+    # -- the loop ---------------------------------------------------------------------------
+    def _advance(self, now: float) -> list[Out]:
+        """Announce the awaited motion once its end pose is in, then step when tick k is ready."""
+        out: list[Out] = []
+        if self.phase is RobotPhase.STEPPED_AWAITING_MOTION:
+            k, res = self.awaiting
+            end = self.sensed.get(k + 1)
+            if end is None:
+                return out
+            out += self._announce(k, res, end)
+        ready = self._ready()
+        if ready is not None:
+            out += self._step(*ready, now)
+        return out
+
+    def _ready(self) -> tuple[int, State] | None:
+        """(the tick to step, my sensed pose for it) when it can be stepped, else None.
+
+        Lock-step: tick ``next_tick`` once its Tick, Poses and the final inbox of the tick before
+        are in.  Realtime: a robot that fell behind joins the world's current tick, with the
+        newest pose it has.
+        """
+        k = self.next_tick
+        if self.latest_tick < k:
+            return None  # the world has not started tick k
+        if self.realtime:
+            k = self.latest_tick
+            sensed = self.sensed.get(k) or self.sensed.get(max(self.sensed, default=-1))
+            return None if sensed is None else (k, sensed)
+        sensed = self.sensed.get(k)
+        if sensed is None or (k > 0 and k - 1 not in self.finals):
+            return None
+        return k, sensed
+
+    def _step(self, k: int, sensed: State, now: float) -> list[Out]:
+        """Steps 1-4: run :func:`step` on everything delivered; send Decision and Command."""
+        items, packets = decode_items(self.pending)
+        self.pending = []
+        self.finals.discard(k - 1)
+        # skipped ticks (realtime): no packet of tick k-1 went out, so nothing is announced for k
+        st = self.state if self.state.tick == k else replace(self.state, tick=k, announced=None)
+        news = self.news.pop(k, NO_NEWS)
+        res = step(self.cfg, st, items, sensed, tick_rng(self.seed, self.me, k), news)
+        if res.rejected:
+            self.rejected += len(res.rejected)
+            self.reject_reasons.update(why.split(":", 1)[0] for _, why in res.rejected)
+            self._log_rejections(now)
+        out = [Out(self.k_decision, protocol.encode(decision_message(k, self.me, sensed, res, packets))),
+               Out(self.k_cmd, protocol.encode(protocol.Command(k, self.me, int(res.applied))))]
+        self.awaiting = (k, res)
+        self.phase = RobotPhase.STEPPED_AWAITING_MOTION
+        for t in [t for t in self.sensed if t < k]:
+            del self.sensed[t]
+        for t in [t for t in self.news if t < k]:
+            del self.news[t]
+        return out
+
+    def _log_rejections(self, now: float, force: bool = False) -> None:
+        """One summary line of the packets rejected since the last one, at most once a second."""
+        if not self.reject_reasons:
+            return
+        if not force and now - self.reject_logged < REJECT_LOG_S:
+            return
+        self.reject_logged = now
+        what = ", ".join(f"{why} {n}" for why, n in sorted(self.reject_reasons.items()))
+        self._say(INFO, f"robot {self.me}: {sum(self.reject_reasons.values())} packets rejected "
+                        f"({what}); {self.rejected} in all")
+        self.reject_reasons.clear()
+
+    def _announce(self, k: int, res: StepResult, end: State) -> list[Out]:
+        """Step 5: broadcast the packet only when the world carried out the predicted motion."""
+        if end == res.state.state:
+            out = Out(self.k_packet, encode_packet(res.packet))
+        else:
+            self.withheld += 1
+            why = f"world reports {end}, expected {res.state.state}"
+            self._say(INFO, f"robot {self.me} tick {k}: packet withheld: {why}")
+            out = Out(self.k_withheld, protocol.encode(protocol.Withheld(k, self.me, why)))
+        self.state = res.state
+        self.awaiting = None
+        self.next_tick = k + 1
+        self.phase = RobotPhase.WAITING_FOR_TICK
+        return [out]
