@@ -16,6 +16,21 @@ from dataclasses import dataclass, field, replace
 from typing import TypeVar
 
 
+MAX_DELAY_S = 3600.0  # a delay beyond an hour is a typo, and would overflow the late-tick count
+
+
+class LossSpecError(ValueError):
+    """A loss setting out of range; ``field`` is the :class:`LinkSpec` field it names."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field} {message}")
+        self.field, self.message = field, message
+
+
+def _number(v: object) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 @dataclass(frozen=True)
 class LinkSpec:
     """Loss settings of one directed link; validated on construction (ValueError names the field)."""
@@ -27,16 +42,18 @@ class LinkSpec:
     duplicate: float = 0.0                  # probability of a second copy
 
     def __post_init__(self) -> None:
+        """The one validation of loss settings (options, ``fleet netem set``, run specs, recordings)."""
         for name in ("drop", "duplicate"):
             v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {v}")
+            if not _number(v) or not 0.0 <= v <= 1.0:
+                raise LossSpecError(name, f"must be a probability in [0, 1], got {v!r}")
         for name in ("delay_s", "jitter_s"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+            v = getattr(self, name)
+            if not _number(v) or not 0.0 <= v < MAX_DELAY_S:
+                raise LossSpecError(name, f"must be a number of seconds in [0, {MAX_DELAY_S:g}), got {v!r}")
         if self.ge is not None:
-            if len(self.ge) != 4 or not all(0.0 <= v <= 1.0 for v in self.ge):
-                raise ValueError(f"ge must be four probabilities (p, r, 1-h, 1-k), got {self.ge}")
+            if len(self.ge) != 4 or not all(_number(v) and 0.0 <= v <= 1.0 for v in self.ge):
+                raise LossSpecError("ge", f"must be four probabilities (p, r, 1-h, 1-k), got {self.ge!r}")
 
     def describe(self) -> str:
         parts = [f"ge={','.join(map(str, self.ge))}" if self.ge else f"drop={self.drop:g}"]

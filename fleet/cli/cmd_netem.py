@@ -17,7 +17,7 @@ import zenoh
 from fleet.wire import keys, protocol
 from fleet.wire.bus import add_connection_args, open_bus
 from fleet.wire.errors import UserError
-from fleet.mission.options import parse_ge
+from fleet.mission.options import link_spec, parse_ge
 from netem.settings import describe_spec
 
 QUERY_TIMEOUT_S = 5.0
@@ -59,18 +59,13 @@ def _target(args: argparse.Namespace) -> None:
 
 
 def spec_of(args: argparse.Namespace) -> dict:
+    """The fields a ``fleet netem set`` changes, validated as every loss setting is (exit 2)."""
     spec: dict = {}
-    for name, field in (("drop", "drop"), ("duplicate", "duplicate")):
+    for name, field in (("drop", "drop"), ("duplicate", "duplicate"), ("delay", "delay_s"),
+                        ("jitter", "jitter_s")):
         v = getattr(args, name)
         if v is not None:
-            if not 0.0 <= v <= 1.0:
-                raise UserError(f"--{name}", f"must be a probability in [0, 1], got {v}")
-            spec[field] = v
-    for name, field in (("delay", "delay_s"), ("jitter", "jitter_s")):
-        v = getattr(args, name)
-        if v is not None:
-            if v < 0:
-                raise UserError(f"--{name}", "must be >= 0")
+            link_spec(**{field: v})
             spec[field] = v
     if args.ge:
         spec["ge"] = list(parse_ge(args.ge))

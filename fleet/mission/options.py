@@ -8,7 +8,7 @@ import argparse
 from fleet.wire.errors import UserError
 from fleet.mission.scenario import Scenario, from_mapf, load_scenario
 from fleet.mission.spec import SpecAction
-from netem.loss import LinkSpec, LossNetwork
+from netem.loss import LinkSpec, LossNetwork, LossSpecError
 
 DEFAULT_SCENARIO = "paper-n4"
 
@@ -83,12 +83,21 @@ def parse_link(text: str) -> tuple[int, int, float]:
         raise UserError("--link", f"expected S:R=DROP (e.g. 2:1=1.0), got {text!r}") from None
 
 
+OPTION_OF = {"drop": "--drop", "duplicate": "--duplicate", "delay_s": "--delay", "jitter_s": "--jitter",
+             "ge": "--ge"}
+
+
+def link_spec(**fields) -> LinkSpec:
+    """A :class:`LinkSpec` from option values; its own validation, reported as the option's error."""
+    try:
+        return LinkSpec(**fields)
+    except LossSpecError as exc:
+        raise UserError(OPTION_OF.get(exc.field, exc.field), exc.message) from None
+
+
 def spec_from_args(args: argparse.Namespace) -> LinkSpec:
-    for name in ("delay", "jitter"):
-        if getattr(args, name) < 0:
-            raise UserError(f"--{name}", "must be >= 0")
-    return LinkSpec(_prob(args.drop, "--drop"), parse_ge(args.ge), args.delay, args.jitter,
-                    _prob(args.duplicate, "--duplicate"))
+    return link_spec(drop=args.drop, ge=parse_ge(args.ge), delay_s=args.delay, jitter_s=args.jitter,
+                     duplicate=args.duplicate)
 
 
 def network_from_args(args: argparse.Namespace, sc: Scenario, deadline_s: float | None = None) -> LossNetwork:
