@@ -74,3 +74,118 @@ def drive_scenario() -> Callable[..., tuple[int, float]]:
     """``drive_scenario(kind, scenario, drop, seed)`` drives a built-in scenario through a world
     with the in-process fleet simulation's decisions; returns (ticks, min distance)."""
     return _drive_scenario
+
+
+class NodeHarness:
+    """A :class:`world_sim.node.WorldNode` over a kinematic world, driven in memory.
+
+    ``send`` hands the node one event at the harness's ``now`` (or ``at``) and keeps every
+    message it returns decoded in ``puts``; the helpers build the robots' and relay's messages.
+    """
+
+    def __init__(self, scenario: str = "paper-n3", shield: str = "beta", completeness: str = "reach",
+                 **clock) -> None:
+        from fleet.mission.scenario import load_scenario
+        from world_sim.model import make_world
+        from world_sim.node import WorldClock, WorldNode
+
+        self.sc = sc = load_scenario(scenario)
+        self.start = {r.robot_id: (r.start, r.heading) for r in sc.robots}
+        self.world = make_world("kinematic", sc.grid, self.start, sc.r_d, sc.e)
+        clock = {"ready_timeout": 5.0, "stall_timeout": 5.0, **clock}
+        self.node = WorldNode(sc, shield, self.world, "kinematic", 0, WorldClock(**clock),
+                              completeness=completeness)
+        self.now = 0.0
+        self.puts: list[tuple[str, object]] = []
+
+    def send(self, event, at: float | None = None) -> list[tuple[str, object]]:
+        """Hand ``event`` to the node; return (and keep) its messages, decoded."""
+        from fleet.wire import protocol
+
+        if at is not None:
+            self.now = at
+        out = [(k, protocol.decode(b)) for k, b in self.node.handle(event, self.now)]
+        self.puts += out
+        return out
+
+    def msg(self, source: str, message, robot: int | None = None) -> list[tuple[str, object]]:
+        """One protocol message off the subscription ``source`` (a :class:`Source` name)."""
+        from fleet.wire import protocol
+        from world_sim.node import Received, Source
+
+        src = Source[source]
+        key = "" if robot is None else f"robot/{robot}/{src.value}"
+        return self.send(Received(src, protocol.encode(message), key))
+
+    def go_live(self) -> list[tuple[str, object]]:
+        """Every required component's liveliness token appears."""
+        from world_sim.node import Alive
+
+        out = []
+        for name in self.node.required:
+            out += self.send(Alive(name, True))
+        return out
+
+    def packet(self, i: int, k: int, cell=None, next_cell=None):
+        """Robot i's step-5 packet of tick k (by default at its start, announcing staying)."""
+        from robot_agent.packet import Packet
+
+        c = self.start[i][0] if cell is None else cell
+        return Packet(i, k, k + 1, c, self.start[i][1], c if next_cell is None else next_cell)
+
+    def send_packet(self, p) -> list[tuple[str, object]]:
+        from robot_agent.packet import encode_packet
+        from world_sim.node import Received, Source
+
+        return self.send(Received(Source.PACKET, encode_packet(p), f"robot/{p.sender}/packet"))
+
+    def delivery(self, k: int, rows) -> list[tuple[str, object]]:
+        from fleet.wire import protocol
+
+        return self.msg("DELIVERY", protocol.Delivery(k, tuple(rows)))
+
+    def all_delivered(self, k: int) -> list[tuple[str, object]]:
+        """Tick k's packet of every robot (at its current cell), each delivered to every other."""
+        out = []
+        for i in self.sc.roster:
+            cell, _ = self.node.states[i]
+            out += self.send_packet(self.packet(i, k, cell=cell))
+        rows = [(i, j, 1, "", 0) for i in self.sc.roster for j in self.sc.roster if i != j]
+        return out + self.delivery(k, rows)
+
+    def decide(self, k: int, inputs=None, announce=None, robots=None) -> list[tuple[str, object]]:
+        """Decision(k) and Command(k) of every robot (of ``robots``): ``inputs`` default STAY."""
+        from fleet.wire import protocol
+        from robot_agent.abstraction import Input
+
+        out = []
+        for i in (self.sc.roster if robots is None else robots):
+            cell, h = self.node.states[i]
+            u = (inputs or {}).get(i, Input.STAY)
+            nxt = (announce or {}).get(i, cell)
+            out += self.msg("DECISION", protocol.Decision(
+                k, i, cell, h, int(u), int(u), False, False, "", "", nxt, (), (), ()), i)
+            out += self.msg("COMMAND", protocol.Command(k, i, int(u)), i)
+        return out
+
+    def of(self, cls: type, out=None) -> list:
+        """The kept (or the given) messages of one type."""
+        return [m for _, m in (self.puts if out is None else out) if isinstance(m, cls)]
+
+    def close(self) -> None:
+        self.world.close()
+
+
+@pytest.fixture
+def world_node():
+    """``world_node(scenario="paper-n3", shield="beta", completeness="reach", **WorldClock)``:
+    a :class:`NodeHarness` (its kinematic world is closed after the test)."""
+    made: list[NodeHarness] = []
+
+    def make(*args, **kwargs) -> NodeHarness:
+        made.append(NodeHarness(*args, **kwargs))
+        return made[-1]
+
+    yield make
+    for h in made:
+        h.close()

@@ -1,0 +1,664 @@
+"""The world node's sans-IO core: the clock, the monitor and the end of a run, no I/O, no clock.
+
+What: :class:`WorldNode` turns what the world hears (the robots' ``Command``, ``Decision``,
+``Digest`` and step-5 packets, the relay's ``Delivery`` and ``NetemState``, ``Control`` and the
+liveliness of the components) into the world's messages (``Poses``, ``Tick``, ``Event``,
+``Status``, then ``Summary`` and ``Control(stop)``): ``handle(event, now) -> list[Out]``.  It
+sequences the ticks (lock-step: ``Delivery(k-1)`` and, under shield alpha, every digest before
+tick k; realtime: a tick every ``tick_s`` and a command deadline half-way through it), executes
+the commands in the world model it was given (:class:`world_sim.model.World`, kinematic or
+PyBullet: moving the robots is the core's effect on the world, not I/O), checks every tick with
+:func:`fleet.safety.monitor.check_tick` and the independent :class:`fleet.safety.ledger.Ledger`,
+applies ``fleet sim``'s end rules (all arrived, ``--max-ticks``, a repeated joint digest under
+shield alpha and deterministic loss) and the runtime's abort rules (the fleet not live after
+``ready_timeout``, no progress for ``stall_timeout``, a component gone without a stop message),
+and builds the summary.  Every wait is an explicit due time: the driver wakes the node at
+:meth:`WorldNode.next_deadline` with a ``Wake``.  The node is always in one :class:`WorldPhase`;
+log lines are data (:meth:`WorldNode.take_log`) and the summary is :attr:`WorldNode.summary`.
+
+Why: as h11 does for HTTP, the decisions are tested in memory with plain events, and the Zenoh
+driver (:mod:`world_sim.process`) only moves bytes and reads the clock.
+"""
+from __future__ import annotations
+
+import enum
+import math
+import statistics
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import NamedTuple
+
+from fleet.mission.configs import robot_configs
+from fleet.mission.results import SimResult, end_verdict, percentile
+from fleet.mission.scenario import Scenario
+from fleet.safety.ledger import Ledger
+from fleet.safety.monitor import Violation, check_tick
+from fleet.wire import keys, protocol
+from netem.settings import deterministic
+from robot_agent.abstraction import Input, State
+from robot_agent.memory import REACH, STRICT
+from robot_agent.packet import Packet, PacketError, decode_packet
+from robot_agent.step import ALPHA, BETA
+from world_sim.model import World, WorldTickReport
+
+CMD_FRACTION = 0.5  # realtime: commands must arrive within this fraction of a tick
+GONE_GRACE_S = 0.5  # a vanished component aborts the run unless a stop message follows this soon
+WARNING, ERROR = 30, 40  # the numeric levels of the logging module
+
+
+class Source(enum.Enum):
+    """Which subscription a received message came from (the value names it in the log)."""
+
+    COMMAND = "cmd"
+    DECISION = "decision"
+    DIGEST = "digest"
+    DELIVERY = "delivery"
+    PACKET = "packet"
+    NETEM = "netem"
+    CONTROL = "control"
+
+
+class WorldPhase(enum.Enum):
+    """Where the world is in its run."""
+
+    WAITING_FOR_COMPONENTS = "waiting for components"  # every robot, the relay (+ --wait-for)
+    COLLECTING_COMMANDS = "collecting commands"        # Tick(k) is out; gathering Command(k)s
+    WAITING_FOR_DELIVERY = "waiting for delivery"      # lock-step: Delivery(k-1) (+ digests)
+    WAITING_FOR_CLOCK = "waiting for the clock"        # realtime: tick k is due at a wall time
+    LAST_DELIVERY = "last delivery"                    # lock-step: counting the last tick's fates
+    FINISHED = "finished"                              # the summary is out; nothing more is decided
+
+
+@dataclass(frozen=True)
+class Received:
+    """A message's bytes as they came off one subscription, with its relative key."""
+
+    source: Source
+    payload: bytes
+    key: str = ""
+
+
+@dataclass(frozen=True)
+class Alive:
+    """A liveliness token of the run appeared (``up``) or vanished: ``alive/<name>``."""
+
+    name: str
+    up: bool
+
+
+@dataclass(frozen=True)
+class Wake:
+    """Time passed (the driver's wait ended): apply the deadlines that are due."""
+
+
+@dataclass(frozen=True)
+class Shutdown:
+    """The driver was asked to stop (a signal): end the run with its summary."""
+
+
+Event = Received | Alive | Wake | Shutdown
+
+
+class Out(NamedTuple):
+    """One message to put: a key relative to the run's prefix and its encoded payload."""
+
+    key: str
+    payload: bytes
+
+
+class LogLine(NamedTuple):
+    """One line for the driver's log (``level`` as in :mod:`logging`)."""
+
+    level: int
+    text: str
+
+
+class RunAborted(Exception):
+    """The run cannot go on (a component vanished or stalled); the message says which."""
+
+
+@dataclass(frozen=True)
+class WorldClock:
+    """How the world paces its ticks and when it gives up waiting (seconds of ``now``)."""
+
+    realtime: bool = False
+    tick_s: float = 1.0
+    max_ticks: int = 100
+    ready_timeout: float = 60.0
+    stall_timeout: float | None = 60.0
+
+
+def sensed_states(sc: Scenario, report: WorldTickReport) -> dict[int, State]:
+    """The abstract state of every pose: R's state, else the nearest cell and quarter turn."""
+    out = {}
+    for i in sc.roster:
+        s = report.cells.get(i)
+        if s is None:
+            x, y, th = report.poses[i]
+            s = (sc.grid.cell_of(x, y), int(round(th / (math.pi / 2))) % 4)
+        out[i] = s
+    return out
+
+
+def physical_violations(sc: Scenario, k: int, report: WorldTickReport,
+                        states: dict[int, State]) -> list[Violation]:
+    """The world's own checks of tick k: centre distance >= 2 r_d, contacts, relation R."""
+    out = []
+    if report.min_distance_m < 2 * sc.r_d:
+        out.append(Violation(k, f"centre distance {report.min_distance_m:.4f} m below 2 r_d", (), ()))
+    for a, b in report.robot_contacts:
+        out.append(Violation(k, "robot contact", (a, b), (states[a][0], states[b][0])))
+    for i in report.wall_contacts:
+        out.append(Violation(k, "wall contact", (i,), (states[i][0],)))
+    bad = set(report.relation_violations) | {i for i, s in report.cells.items() if s is None}
+    for i in sorted(bad):
+        out.append(Violation(k, "pose out of relation R with its cell", (i,), (states[i][0],)))
+    return out
+
+
+class WorldNode:
+    """The world's decisions: when a tick starts and ends, what it did, and when the run ends."""
+
+    def __init__(self, sc: Scenario, shield: str, world: World, kind: str, seed: int,
+                 clock: WorldClock, wait_for: Iterable[str] = (), completeness: str = REACH) -> None:
+        self.sc, self.shield, self.world, self.kind, self.clock = sc, shield, world, kind, clock
+        self.realtime, self.tick_s = clock.realtime, clock.tick_s
+        self.completeness = completeness
+        self.roster = sc.roster
+        self.cfgs = robot_configs(sc, shield, completeness)
+        self.required = tuple(f"robot-{i}" for i in self.roster) + ("relay",) + tuple(wait_for)
+        self.phase = WorldPhase.WAITING_FOR_COMPONENTS
+        self.k = 0                        # the tick being started or collected (then the next one)
+        self.t0: float | None = None      # the run's start (tick 0's from then on), for wall_s
+        self.t_tick = 0.0                 # when tick k (or the last one) started
+        self.last_progress = 0.0          # the last message, or the start of the current wait
+        self._init_bookkeeping()
+        self._init_result(seed)
+        self.summary: dict | None = None
+        self._log: list[LogLine] = []
+
+    def _init_bookkeeping(self) -> None:
+        sc = self.sc
+        self.alive: set[str] = set()
+        self.gone: dict[str, float] = {}  # required component -> when it vanished
+        self.cmds: dict[int, dict[int, int]] = {}
+        self.decisions: dict[int, dict[int, protocol.Decision]] = {}
+        self.digests: dict[int, dict[int, int]] = {}
+        self.delivered: set[int] = set()
+        # the reference of what every robot knew (docs/semantics.md 3a/3b), fed per tick
+        self.ledger = Ledger(sc.grid, self.roster, {r.robot_id: r.start for r in sc.robots},
+                             self.completeness, self.shield == BETA)
+        self.packets: dict[tuple[int, int], Packet] = {}   # (sender, tick) -> its step-5 packet
+        self.malformed: set[int] = set()                    # senders of an undecodable packet
+        self.unresolved: list[protocol.Delivery] = []       # waiting for a packet's contents
+        self.arrivals: dict[int, dict[int, list[Packet]]] = {}  # tick -> receiver -> copies
+        self.ledger_next = 0                                # the next tick the ledger begins
+        self.halted: dict[int, int] = {}                    # robot -> k_h (halting: a later issue)
+        self.rejoined: dict[int, tuple[tuple[int, int, tuple[int, int]], ...]] = {}  # tick -> rows
+        self.settings: dict | None = None
+        self.det = False
+        self.seen: set[tuple[int, ...]] = set()
+        self.stopped = ""       # why the run was stopped or aborted ('' while it goes on)
+        self.interrupted = False
+        self.end = ""
+
+    def _init_result(self, seed: int) -> None:
+        sc = self.sc
+        res = self.result = SimResult(sc.name, len(sc.robots), self.shield, 0.0, seed,
+                                      self.completeness,
+                                      arrival_tick={i: None for i in self.roster},
+                                      paths={r.robot_id: [r.start] for r in sc.robots})
+        res.arrived = [False] * len(self.roster)
+        self.states: dict[int, State] = {r.robot_id: (r.start, r.heading) for r in sc.robots}
+        self.still = {i: 0 for i in self.roster}
+        self.recent: dict[int, list[protocol.Decision]] = {i: [] for i in self.roster}
+        self.min_distance = math.inf
+        self.withheld = 0
+        self.latency: list[float] = []
+        self.sim_time = 0.0
+
+    # -- what the driver wires up -----------------------------------------------------------
+    def subscriptions(self) -> dict[str, Source]:
+        """The keys to subscribe to, each with the source its messages are tagged with."""
+        subs = {keys.COMMAND: Source.COMMAND, keys.DECISION: Source.DECISION}
+        if self.shield == ALPHA:
+            subs[keys.DIGEST] = Source.DIGEST
+        subs.update({keys.DELIVERY: Source.DELIVERY, keys.PACKET: Source.PACKET,
+                     keys.NETEM_STATE: Source.NETEM, keys.CONTROL: Source.CONTROL})
+        return subs
+
+    def publications(self) -> list[str]:
+        """The keys this node may put on (declared up front by the driver)."""
+        return [keys.POSES, keys.TICK, keys.EVENT, keys.STATUS, keys.SUMMARY, keys.CONTROL]
+
+    def take_log(self) -> list[LogLine]:
+        """The log lines decided since the last call (the driver writes them)."""
+        lines, self._log = self._log, []
+        return lines
+
+    def next_deadline(self) -> float | None:
+        """The monotonic time the node must next be woken at (None: only a message moves it)."""
+        if self.phase is WorldPhase.FINISHED or self.t0 is None:
+            return None
+        due = self._phase_deadline()
+        if self.gone and not self.stopped:
+            grace = min(self.gone.values()) + GONE_GRACE_S
+            due = grace if due is None else min(due, grace)
+        return due
+
+    def _phase_deadline(self) -> float | None:
+        """When the current wait times out, or its realtime step is due."""
+        if self.phase is WorldPhase.WAITING_FOR_COMPONENTS:
+            return self.t0 + self.clock.ready_timeout
+        if self.phase is WorldPhase.WAITING_FOR_CLOCK:
+            return self.t_tick + self.tick_s
+        if self.phase is WorldPhase.COLLECTING_COMMANDS and self.realtime:
+            return self.t_tick + CMD_FRACTION * self.tick_s
+        if self.clock.stall_timeout is None:
+            return None
+        return self.last_progress + self.clock.stall_timeout
+
+    # -- events -------------------------------------------------------------------------------
+    def handle(self, event: Event, now: float) -> list[Out]:
+        """Take one event at monotonic time ``now``; return the messages to put, in order.
+
+        The first event's ``now`` is the start of the run (the ready timeout counts from it).
+        """
+        if self.phase is WorldPhase.FINISHED:
+            return []
+        if self.t0 is None:
+            self.t0 = now
+        if isinstance(event, Shutdown):
+            self.interrupted = True
+        elif isinstance(event, Alive):
+            self._on_alive(event, now)
+        elif isinstance(event, Received):
+            self.last_progress = now
+            self._on(event)
+        return self._advance(now)
+
+    def _say(self, level: int, text: str) -> None:
+        self._log.append(LogLine(level, text))
+
+    def _on_alive(self, ev: Alive, now: float) -> None:
+        self.last_progress = now
+        if ev.up:
+            self.alive.add(ev.name)
+            return
+        self.alive.discard(ev.name)
+        started = self.phase is not WorldPhase.WAITING_FOR_COMPONENTS
+        if ev.name in self.required and started and not self.end and ev.name not in self.gone:
+            self.gone[ev.name] = now  # a stop message may be just behind it
+
+    def _on(self, ev: Received) -> None:
+        """Record what one message says."""
+        if ev.source is Source.PACKET:
+            n = len("robot/")
+            self._on_packet(ev.key[n:ev.key.find("/", n)], ev.payload)
+            return
+        try:
+            msg = protocol.decode(ev.payload)
+        except protocol.MessageError as exc:
+            self._say(WARNING, f"world: undecodable {ev.source.value} message: {exc}")
+            return
+        src = ev.source
+        if src is Source.COMMAND and isinstance(msg, protocol.Command):
+            self.cmds.setdefault(msg.tick, {})[msg.robot] = msg.input
+        elif src is Source.DECISION and isinstance(msg, protocol.Decision):
+            self.decisions.setdefault(msg.tick, {})[msg.robot] = msg
+            if msg.robot in self.recent:
+                self.recent[msg.robot] = [*self.recent[msg.robot][-3:], msg]
+        elif src is Source.DIGEST and isinstance(msg, protocol.Digest):
+            self.digests.setdefault(msg.tick, {})[msg.robot] = msg.digest
+        elif src is Source.DELIVERY and isinstance(msg, protocol.Delivery):
+            self.unresolved.append(msg)
+            self._resolve()
+        elif src is Source.NETEM and isinstance(msg, protocol.NetemState):
+            self._on_netem(msg)
+        elif src is Source.CONTROL and isinstance(msg, protocol.Control) and msg.command == "stop":
+            self.stopped = self.stopped or "stopped"
+
+    def _on_packet(self, who: str, data: bytes) -> None:
+        """A robot's step-5 packet: its contents, for the ledger (the relay reports its fates)."""
+        try:
+            sender = int(who)
+        except ValueError:
+            return
+        try:
+            p = decode_packet(data)
+        except PacketError:
+            self.malformed.add(sender)  # its copies carry nothing any robot can use
+            return
+        if p.tick in self.delivered:
+            return  # realtime: it missed its tick at the relay, which reported it missing
+        self.packets[(sender, p.tick)] = p
+        if self.unresolved:
+            self._resolve()
+
+    def _on_netem(self, msg: protocol.NetemState) -> None:
+        if self.settings is None:
+            d = msg.settings.get("default", {})
+            self.result.drop = float("nan") if d.get("ge") else float(d.get("drop", 0.0))
+        elif msg.settings != self.settings:
+            self.seen.clear()  # a new loss regime: earlier joint states prove nothing
+        self.settings = msg.settings
+        self.det = self.shield == ALPHA and not self.realtime and deterministic(msg.settings)
+
+    # -- the relay's deliveries and the ledger -----------------------------------------------
+    def _resolvable(self, msg: protocol.Delivery) -> bool:
+        """Whether every forwarded packet of ``msg`` is known (lock-step waits for it; in
+        realtime an unknown one is simply left out)."""
+        if self.realtime:
+            return True
+        return all((r[0], msg.tick) in self.packets or r[0] in self.malformed
+                   for r in msg.links if r[2] > 0)
+
+    def _resolve(self) -> None:
+        """Take in the relay's deliveries, in order, once the packets they forward are known."""
+        while self.unresolved and self._resolvable(self.unresolved[0]):
+            self._count_delivery(self.unresolved.pop(0))
+
+    def _count_delivery(self, msg: protocol.Delivery) -> None:
+        """Count the fates of tick ``msg.tick``'s packets and schedule their arrivals for the
+        ledger: a copy arrives at tick ``tick + 1 + late`` (late copies only under ``reach``)."""
+        res, t = self.result, msg.tick
+        for row in msg.links:
+            i, j, copies, reason = row[:4]
+            late = int(row[4]) if len(row) > 4 else 0
+            if reason in ("withheld", "halted"):
+                self.withheld += 1
+                continue
+            res.packets_sent += 1
+            res.packets_dropped += copies == 0
+            res.packets_late += reason == "late"
+            p = self.packets.get((i, t))
+            if copies and p is not None:
+                at = max(t + 1 + late, self.ledger_next)  # realtime: a delivery that came late
+                self.arrivals.setdefault(at, {}).setdefault(j, []).extend([p] * copies)
+        for key in [key for key in self.packets if key[1] <= t]:
+            del self.packets[key]
+        self.delivered.add(t)
+
+    def _why_not(self, k: int, movers: list[tuple[int, tuple[int, int]]],
+                 decs: dict[int, protocol.Decision]) -> dict[int, str]:
+        """What forbade each mover's translation ('' if nothing), from the ledger.
+
+        The ledger begins tick k with every copy delivered for it.  In realtime the world may
+        execute tick k before ``Delivery(k-1)`` is in: the robot's own report is trusted then.
+        """
+        exact = k == 0 or k - 1 in self.delivered
+        arrivals: dict[int, list[Packet]] = {}
+        for t in sorted(t for t in self.arrivals if t <= k):
+            for j, ps in self.arrivals.pop(t).items():
+                arrivals.setdefault(j, []).extend(ps)
+        self.ledger.begin(k, arrivals, self.halted, self.rejoined.pop(k, ()))
+        self.ledger_next = k + 1
+        if exact:
+            return {i: self.ledger.why_not(i, c) for i, c in movers}
+        out = {}
+        for i, _ in movers:
+            d = decs.get(i)
+            if d is None or k == 0:
+                out[i] = "incomplete inbox: no decision"
+            elif self.completeness == STRICT and d.dropout:
+                out[i] = "incomplete inbox (the robot's report)"
+            else:
+                out[i] = ""
+        return out
+
+    # -- what the waits wait for --------------------------------------------------------------
+    def _is_halted(self, now: float) -> bool:
+        """Stop requested, or a required component gone for GONE_GRACE_S without a stop message."""
+        if self.gone and not self.stopped:
+            name, t = min(self.gone.items(), key=lambda kv: kv[1])
+            if now - t >= GONE_GRACE_S:
+                self.stopped = f"aborted: {name} went away"
+        return self.interrupted or bool(self.stopped)
+
+    def _stalled(self, now: float) -> bool:
+        timeout = self.clock.stall_timeout
+        return timeout is not None and now - self.last_progress >= timeout
+
+    def _stall(self) -> RunAborted:
+        return RunAborted(f"no progress for {self.clock.stall_timeout:g} s waiting for "
+                          f"{self.missing(self.k)}")
+
+    def missing(self, k: int) -> str:
+        """What tick k still waits for (for the stall message)."""
+        if k > 0 and k - 1 not in self.delivered:
+            if any(d.tick == k - 1 for d in self.unresolved):
+                d = next(d for d in self.unresolved if d.tick == k - 1)
+                need = sorted({r[0] for r in d.links if r[2] > 0 and (r[0], d.tick) not in self.packets})
+                return f"tick {k - 1}: the packet of " + ", ".join(f"robot-{i}" for i in need)
+            return f"tick {k - 1}: the relay's delivery"
+        if not self._have_digests(k):
+            return f"tick {k}: " + ", ".join(f"robot-{i} digest" for i in self.roster
+                                             if i not in self.digests.get(k, {}))
+        need = [f"robot-{i} command" for i in self.roster if i not in self.cmds.get(k, {})]
+        need += [f"robot-{i} decision" for i in self.roster if i not in self.decisions.get(k, {})]
+        return f"tick {k}: " + (", ".join(need) or "nothing")
+
+    def _have_digests(self, k: int) -> bool:
+        if self.shield != ALPHA or k == 0 or self.realtime:
+            return True
+        return len(self.digests.get(k, ())) == len(self.roster)
+
+    def _have_all(self, k: int) -> bool:
+        n = len(self.roster)
+        return len(self.cmds.get(k, ())) == n and len(self.decisions.get(k, ())) == n
+
+    # -- the phases ---------------------------------------------------------------------------
+    def _advance(self, now: float) -> list[Out]:
+        """Move through the phases as far as what is in allows (each step may enable the next)."""
+        out: list[Out] = []
+        while self.phase is not WorldPhase.FINISHED:
+            try:
+                step = self._step_phase(now)
+            except RunAborted as exc:
+                self.stopped = f"aborted: {exc}"
+                self._say(ERROR, f"world: {exc}")
+                step = self._finish(now)
+            if step is None:
+                return out
+            out += step
+        return out
+
+    def _step_phase(self, now: float) -> list[Out] | None:
+        """One transition out of the current phase, or None when it must keep waiting."""
+        phase = self.phase
+        if phase is WorldPhase.WAITING_FOR_COMPONENTS:
+            return self._await_components(now)
+        if phase is WorldPhase.COLLECTING_COMMANDS:
+            return self._await_commands(now)
+        if phase is WorldPhase.WAITING_FOR_DELIVERY:
+            if self.k - 1 in self.delivered and self._have_digests(self.k):
+                return self._next_tick(now)
+            return self._halt_or_stall(now)
+        if phase is WorldPhase.WAITING_FOR_CLOCK:
+            if self._is_halted(now):
+                return self._finish(now)
+            return self._next_tick(now) if now >= self.t_tick + self.tick_s else None
+        # LAST_DELIVERY: let the last packets' fate be counted
+        if self.k - 1 in self.delivered:
+            return self._finish(now)
+        return self._halt_or_stall(now)
+
+    def _halt_or_stall(self, now: float) -> list[Out] | None:
+        """A lock-step wait that is not done: end on a stop, abort when it stalled."""
+        if self._is_halted(now):
+            return self._finish(now)
+        if self._stalled(now):
+            raise self._stall()
+        return None
+
+    def _await_components(self, now: float) -> list[Out] | None:
+        if all(c in self.alive for c in self.required):
+            poses = self.world.poses()
+            out = [Out(keys.POSES, protocol.encode(self._poses_msg(0, poses, self.states)))]
+            self.t0 = self.t_tick = now
+            return out + self._start_tick(now)
+        if self._is_halted(now):
+            return self._finish(now)
+        if now - self.t0 >= self.clock.ready_timeout:
+            missing = ", ".join(c for c in self.required if c not in self.alive)
+            raise RunAborted(f"timed out after {self.clock.ready_timeout:g} s waiting for {missing}")
+        return None
+
+    def _await_commands(self, now: float) -> list[Out] | None:
+        """Tick k's commands: all of them (lock-step) or those in before the deadline."""
+        if not self.realtime:
+            if self._have_all(self.k):
+                return self._end_tick(now)
+            return self._halt_or_stall(now)
+        if self._is_halted(now):
+            return self._finish(now)
+        if self._have_all(self.k) or now >= self.t_tick + CMD_FRACTION * self.tick_s:
+            return self._end_tick(now)
+        return None
+
+    def _next_tick(self, now: float) -> list[Out]:
+        """Tick k may start: unless ``fleet sim``'s cycle rule ends the run first."""
+        if self._cycle(self.k):
+            return self._finish(now)
+        return self._start_tick(now)
+
+    def _start_tick(self, now: float) -> list[Out]:
+        """``Tick(k)`` with the robots halted and rejoined in tick k (docs/semantics.md 3b; the
+        world halts no robot yet, so both are empty for now)."""
+        k = self.k
+        self.t_tick = self.last_progress = now
+        self.phase = WorldPhase.COLLECTING_COMMANDS
+        halted = tuple(sorted(self.halted.items()))
+        rejoined = tuple((j, kr, c[0], c[1]) for j, kr, c in self.rejoined.get(k, ()))
+        return [Out(keys.TICK, protocol.encode(protocol.Tick(k, self.sim_time, halted, rejoined)))]
+
+    def _end_tick(self, now: float) -> list[Out]:
+        """Execute tick k; then the run ends, or the next tick is awaited."""
+        self.latency.append(now - self.t_tick)
+        out = self._execute(self.k)
+        self.k += 1
+        k = self.result.ticks = self.k
+        self._forget(k)
+        self.last_progress = now
+        if self.result.all_arrived or k >= self.clock.max_ticks:
+            self.end = "arrived" if self.result.all_arrived else "max-ticks"
+            if self.realtime:
+                return out + self._finish(now)
+            self.phase = WorldPhase.LAST_DELIVERY
+        else:
+            self.phase = WorldPhase.WAITING_FOR_CLOCK if self.realtime else WorldPhase.WAITING_FOR_DELIVERY
+        return out
+
+    def _forget(self, k: int) -> None:
+        for d in (self.cmds, self.decisions, self.digests):
+            for t in [t for t in d if t < k - 1]:
+                del d[t]
+
+    def _cycle(self, k: int) -> bool:
+        """``fleet sim``'s rule: under deterministic settings a repeated joint state is a deadlock."""
+        if not (self.det and k > 0):
+            return False
+        joint = tuple(self.digests[k][i] for i in self.roster)
+        if joint in self.seen:
+            self.result.cycle = self.result.deadlock = True
+            self.end = "deadlock"
+            return True
+        self.seen.add(joint)
+        return False
+
+    # -- one tick in the world ----------------------------------------------------------------
+    def _poses_msg(self, k: int, poses: dict, cells: dict[int, State]) -> protocol.Poses:
+        rows = tuple((i, float(poses[i][0]), float(poses[i][1]), float(poses[i][2]),
+                      cells[i][0][0], cells[i][0][1], cells[i][1]) for i in self.roster)
+        return protocol.Poses(k, rows, self.sim_time)
+
+    def _execute(self, k: int) -> list[Out]:
+        """Run tick k's commands in the world; publish the end poses, the violations, the status."""
+        cmds, decs = self.cmds.get(k, {}), self.decisions.get(k, {})
+        commands = {i: Input(cmds[i]) for i in self.roster if i in cmds and i in decs}
+        report = self.world.execute(commands)
+        self.sim_time = report.sim_time_s
+        before = {i: s[0] for i, s in self.states.items()}
+        after_states = sensed_states(self.sc, report)
+        out = [Out(keys.POSES, protocol.encode(self._poses_msg(k + 1, report.poses, after_states)))]
+        after = {i: s[0] for i, s in after_states.items()}
+        last = self._last_decisions(k)  # each robot's latest step before tick k
+        announced = {i: (last[i].next_cell if i in last else None) for i in self.roster}
+        why = self._why_not(k, [(i, after[i]) for i in self.roster if after[i] != before[i]], decs)
+        found = check_tick(k, before, after, announced, {}, {}, why)
+        found += physical_violations(self.sc, k, report, after_states)
+        for v in found:
+            self.result.violations.append(v)
+            out.append(Out(keys.EVENT, protocol.encode(protocol.Event(k, v.kind, v.robots, v.cells))))
+        self._account(k, decs, before, after, after_states)
+        self.min_distance = min(self.min_distance, report.min_distance_m)
+        res = self.result
+        out.append(Out(keys.STATUS, protocol.encode(protocol.Status(
+            k + 1, sum(res.arrived), res.packets_dropped, res.shield_overrides,
+            self.min_distance if math.isfinite(self.min_distance) else -1.0))))
+        return out
+
+    def _account(self, k: int, decs: dict[int, protocol.Decision], before: dict, after: dict,
+                 after_states: dict[int, State]) -> None:
+        """Count tick k's decisions, motions and arrivals into the result."""
+        res = self.result
+        for i in self.roster:
+            d = decs.get(i)
+            if d is not None:
+                res.robot_ticks += 1
+                res.full_knowledge_ticks += d.full_knowledge
+                res.shield_overrides += d.overridden
+                res.avoidance_trajectories += d.event in ("avoidance", "yield")
+            moved = after[i] != before[i]
+            self.still[i] = 0 if moved else self.still[i] + 1
+            if moved:
+                res.paths[i].append(after[i])
+            at_goal = self.cfgs[i].controller.at_goal(after_states[i])
+            if at_goal and res.arrival_tick[i] is None:
+                res.arrival_tick[i] = k + 1
+            elif not at_goal:
+                res.arrival_tick[i] = None
+        res.arrived = [res.arrival_tick[i] is not None for i in self.roster]
+        self.states = after_states
+
+    def _last_decisions(self, k: int) -> dict[int, protocol.Decision]:
+        """Per robot, its latest decision before tick k: what it announced and blocks now (in
+        lock-step always tick k-1's; in realtime a robot that fell behind may have skipped ticks,
+        and a decision that missed the deadline still set the robot's announcement)."""
+        out = {}
+        for i, ds in self.recent.items():
+            before = [d for d in ds if d.tick < k]
+            if before:
+                out[i] = before[-1]
+        return out
+
+    # -- the end ------------------------------------------------------------------------------
+    def _finish(self, now: float) -> list[Out]:
+        """The end-of-run verdict and the summary; then ``Summary`` and ``Control(stop)``."""
+        res = self.result
+        res.ticks = k = self.k
+        last_reason = {i: ds[-1].reason for i, ds in self.recent.items() if ds}
+        end_verdict(res, self.still, last_reason, self.roster)
+        if self.stopped and not self.end:
+            self.end = self.stopped
+        self.phase = WorldPhase.FINISHED
+        wall = now - self.t0
+        s = res.summary()
+        s.update({
+            "min_distance_m": self.min_distance if math.isfinite(self.min_distance) else None,
+            "world": self.kind, "realtime": self.realtime, "tick_s": self.tick_s,
+            "end": self.end or "stopped", "cycle": res.cycle, "packets_withheld": self.withheld,
+            "paths": {str(i): [list(c) for c in p] for i, p in res.paths.items()},
+            "final": {str(i): {"cell": list(self.states[i][0]), "heading": self.states[i][1],
+                               "next_cell": (list(self.recent[i][-1].next_cell)
+                                             if self.recent[i] else None)}
+                      for i in self.roster},
+            "sim_time_s": self.sim_time, "wall_s": round(wall, 4),
+            "ticks_per_s": round(k / wall, 2) if wall > 0 else None,
+            "decision_latency_ms": {
+                "median": round(1e3 * statistics.median(self.latency), 3) if self.latency else None,
+                "p99": round(1e3 * percentile(self.latency, 0.99), 3) if self.latency else None},
+        })
+        self.summary = s
+        return [Out(keys.SUMMARY, protocol.encode(protocol.Summary(s))),
+                Out(keys.CONTROL, protocol.encode(protocol.Control("stop")))]
