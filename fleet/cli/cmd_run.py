@@ -23,14 +23,13 @@ import threading
 import time
 from pathlib import Path
 
+from fleet.mission.results import default_max_ticks, exit_status, show_summary
 from fleet.wire import keys, protocol
-from fleet.mission.results import print_summary
 from fleet.wire.bus import Bus, check_prefix, open_bus
 from fleet.wire.errors import UserError
 from fleet.mission.spec import RunSpec, write_spec
 from fleet.mission.options import add_scenario_args, network_from_args, scenario_from_args
 from fleet.cli.progress import Progress
-from fleet.mission.results import default_max_ticks, exit_status
 from fleet.runtime.supervisor import ChildFailed, Supervisor
 from fleet.wire.zconfig import check_endpoint, free_port
 
@@ -214,12 +213,8 @@ def _report(summary: dict | None, failure: str, caught: int, pids: dict, args: a
         print("fleet: interrupted before the world reported a summary", file=sys.stderr)
         return 128 + (caught or signal.SIGINT)
     summary["pids"] = pids
-    if args.record:
-        summary["record"] = args.record
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print_summary(summary, sys.stdout)
+    show_summary(summary, args.json, args.record, sys.stdout)
+    if not args.json:
         md = summary.get("min_distance_m")
         print(f"  min centre distance {md if md is None else round(md, 4)} m; world {summary.get('world')}; "
               f"ended: {summary.get('end')}")

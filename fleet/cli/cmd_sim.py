@@ -2,16 +2,14 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
+from fleet.mission.results import default_max_ticks, show_summary
 from fleet.wire.errors import UserError
 from fleet.mission.options import (add_scenario_args, check_faults, network_from_args, parse_faults,
                            scenario_from_args)
 from fleet.cli.progress import Progress
 from fleet.mission.scenario import builtin_names, load_scenario
-from fleet.mission.results import print_summary
-from fleet.mission.results import default_max_ticks
 from fleet.runtime.sim import FleetSim
 
 
@@ -70,11 +68,5 @@ def cmd_sim(args: argparse.Namespace) -> int:
         bar.close()
         if recorder:
             recorder.close()
-    summary = res.summary()
-    if args.record:
-        summary["record"] = args.record
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print_summary(summary, sys.stdout)
+    show_summary(res.summary(), args.json, args.record, sys.stdout)
     return res.exit_status

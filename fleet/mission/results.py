@@ -2,6 +2,7 @@
 the benchmarks: the end-of-run verdict, the exit status, the summary and its text form."""
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 
@@ -96,6 +97,16 @@ def end_verdict(res: SimResult, still: dict[int, int], last_reason: dict[int, st
         res.stalled = True
     else:
         res.deadlock = True
+
+
+def show_summary(summary: dict, as_json: bool, record: str | None, out) -> None:
+    """Print a run's summary as one JSON line or as text (``fleet sim`` and ``fleet run``)."""
+    if record:
+        summary["record"] = record
+    if as_json:
+        print(json.dumps(summary), file=out)
+    else:
+        print_summary(summary, out)
 
 
 def print_summary(s: dict, out) -> None:
