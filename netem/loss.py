@@ -15,7 +15,6 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import TypeVar
 
-
 MAX_DELAY_S = 3600.0  # a delay beyond an hour is a typo, and would overflow the late-tick count
 
 

@@ -29,13 +29,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-from fleet.wire.errors import UserError
-from fleet.mission.scenario import RobotSpec, Scenario
-from fleet.wire.records import decision_message
 from fleet.mission.configs import robot_configs
+from fleet.mission.scenario import RobotSpec, Scenario
+from fleet.wire.errors import UserError
+from fleet.wire.records import decision_message
 from recordings.model import Recording
-from robot_agent.packet import Packet, decode_packet, encode_packet
 from robot_agent.memory import COMPLETENESS, NO_NEWS, REACH, TickNews
+from robot_agent.packet import Packet, decode_packet, encode_packet
 from robot_agent.rng import tick_rng
 from robot_agent.step import RobotState, step
 

@@ -35,8 +35,17 @@ from robot_agent.avoidance import avoidance_trajectory, trajectory_cells, trajec
 from robot_agent.barrier import Others, safe_inputs
 from robot_agent.controller import DijkstraController
 from robot_agent.grid import Cell, GridMap
-from robot_agent.memory import (COMPLETENESS, NO_NEWS, REACH, STRICT, PlanKnowledge, ReachView,
-                                TickNews, reach_view, update_memory)
+from robot_agent.memory import (
+    COMPLETENESS,
+    NO_NEWS,
+    REACH,
+    STRICT,
+    PlanKnowledge,
+    ReachView,
+    TickNews,
+    reach_view,
+    update_memory,
+)
 from robot_agent.packet import Packet, assemble_inbox
 
 ALPHA = "alpha"

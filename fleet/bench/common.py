@@ -9,8 +9,8 @@ import os
 import resource
 from pathlib import Path
 
-from fleet.wire.errors import UserError
 from fleet.mission.scenario import MAPS_DIR
+from fleet.wire.errors import UserError
 
 DEFAULT_MAPS_DIR = MAPS_DIR  # fleet/mission/mapf/, package data (pyproject.toml)
 

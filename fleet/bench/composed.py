@@ -48,7 +48,7 @@ from itertools import combinations
 import numpy as np
 
 from robot_agent.abstraction import INPUTS, successors
-from robot_agent.grid import Cell, GridMap, HEADINGS
+from robot_agent.grid import HEADINGS, Cell, GridMap
 
 MODELS = ("position", "headings")
 N_INPUTS = 5

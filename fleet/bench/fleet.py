@@ -43,8 +43,8 @@ import numpy as np
 
 from fleet.bench.common import map_file
 from fleet.mission.results import percentile
-from fleet.wire.errors import UserError
 from fleet.mission.scenario import Scenario, from_mapf, random_robots, validate
+from fleet.wire.errors import UserError
 
 MAPS = ("random-32-32-20", "empty-32-32", "arena", "warehouse")
 SCEN = {"random-32-32-20": "random-32-32-20-random-1.scen"}
@@ -180,9 +180,8 @@ def timed_step(step_fn):
 
 def run_job(job: Job) -> dict:
     """Simulate one (map, robots, drop, seed); the per-run record of the matrix."""
-    from fleet.mission.results import default_max_ticks
+    from fleet.mission.results import default_max_ticks, end_verdict
     from fleet.runtime.sim import FleetSim
-    from fleet.mission.results import end_verdict
     from netem.loss import LinkSpec, LossNetwork
     from robot_agent.controller import shortest_lengths
     from robot_agent.step import step

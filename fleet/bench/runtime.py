@@ -29,10 +29,10 @@ import sys
 import time
 from pathlib import Path
 
-from fleet.wire import protocol
 from fleet.bench.common import maps_dir
-from fleet.wire.errors import UserError
 from fleet.runtime.launch import new_prefix, run_fleet
+from fleet.wire import protocol
+from fleet.wire.errors import UserError
 
 SIZES = (3, 4, 10, 20)
 WORLDS = ("kinematic", "physics")
@@ -69,8 +69,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def sim_row(args: list[str], seed: int) -> dict:
     """``fleet sim`` on the same scenario: ticks/s and the per-tick time of all decisions."""
     import fleet.runtime.sim as sim_mod
-    from fleet.mission.results import default_max_ticks, percentile
     from fleet.mission.options import add_scenario_args, network_from_args, scenario_from_args
+    from fleet.mission.results import default_max_ticks, percentile
     p = argparse.ArgumentParser()
     add_scenario_args(p)
     a = p.parse_args([*args, "--seed", str(seed)])

@@ -36,8 +36,8 @@ from pathlib import Path
 
 from fleet.bench.common import map_file, peak_rss_mb, reset_peak, rss_mb, vm_size_bytes
 from fleet.bench.states import fig10_rows
-from fleet.wire.errors import UserError
 from fleet.mission.scenario import load_map_file, load_scenario
+from fleet.wire.errors import UserError
 from robot_agent.grid import Cell, GridMap
 
 PAPER_SCENARIO = "paper-n4"
@@ -119,6 +119,7 @@ def child_main() -> None:
     grid = _load_grid(spec["map"])
     targets = [((t[0], t[1]), t[2]) for t in spec["targets"]]
     import numpy  # noqa: F401  - imported before the baseline so it is not counted
+
     import fleet.bench.composed  # noqa: F401
     import robot_agent.controller  # noqa: F401
     if spec.get("budget_mb"):

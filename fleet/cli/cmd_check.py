@@ -14,10 +14,21 @@ import sys
 import time
 from pathlib import Path
 
-from fleet.assurance.check import (MUTANTS, SUITE_MAPS, SUITE_SMALL, CheckOptions, CheckResult, all_placements,
-                                   check, format_trace, peak_rss_mib, suite_scenario, write_counterexample)
-from fleet.wire.errors import UserError
+from fleet.assurance.check import (
+    MUTANTS,
+    SUITE_MAPS,
+    SUITE_SMALL,
+    CheckOptions,
+    CheckResult,
+    all_placements,
+    check,
+    format_trace,
+    peak_rss_mib,
+    suite_scenario,
+    write_counterexample,
+)
 from fleet.mission.scenario import Scenario, load_map_file, load_scenario, resolve_mapf_file
+from fleet.wire.errors import UserError
 from robot_agent.grid import GridMap
 
 
@@ -38,6 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-halts", type=int, default=1, metavar="N", help="halts per robot (default 1)")
     p.add_argument("--no-rejoin", action="store_true", help="with --halts: halted robots never rejoin")
     p.add_argument("--mutant", choices=MUTANTS, help="weaken the shield to show the check has teeth")
+    p.add_argument("--no-reduce", action="store_true",
+                   help="reach: keep the coarser age cap and every packet field (no sound reduction)")
     p.add_argument("--max-states", type=int, default=2_000_000, metavar="N",
                    help="state bound per instance; exceeding it ends the search with status 1")
     p.add_argument("--max-depth", type=int, default=None, metavar="D", help="tick bound (status 1 if hit)")
@@ -94,7 +107,8 @@ def _options(args: argparse.Namespace) -> CheckOptions:
         raise UserError("--mutant", "no-widening weakens the reach rule: use --completeness reach")
     opts = CheckOptions(shield=args.shield, completeness=args.completeness, max_late=args.max_late,
                         halts=args.halts, max_halts=args.max_halts, rejoin=not args.no_rejoin,
-                        mutant=args.mutant, max_states=args.max_states, max_depth=args.max_depth)
+                        mutant=args.mutant, max_states=args.max_states, max_depth=args.max_depth,
+                        reduce=not args.no_reduce)
     opts.validate()
     if args.max_depth is not None and args.max_depth < 1:
         raise UserError("--max-depth", "must be at least 1")

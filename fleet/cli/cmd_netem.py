@@ -14,10 +14,10 @@ import json
 
 import zenoh
 
+from fleet.mission.options import link_spec, parse_ge
 from fleet.wire import keys, protocol
 from fleet.wire.bus import add_connection_args, open_bus
 from fleet.wire.errors import UserError
-from fleet.mission.options import link_spec, parse_ge
 from netem.settings import describe_spec
 
 QUERY_TIMEOUT_S = 5.0

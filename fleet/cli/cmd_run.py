@@ -23,14 +23,14 @@ import threading
 import time
 from pathlib import Path
 
+from fleet.cli.progress import Progress
+from fleet.mission.options import add_scenario_args, network_from_args, scenario_from_args
 from fleet.mission.results import default_max_ticks, exit_status, show_summary
+from fleet.mission.spec import RunSpec, write_spec
+from fleet.runtime.supervisor import ChildFailed, Supervisor
 from fleet.wire import keys, protocol
 from fleet.wire.bus import Bus, check_prefix, open_bus
 from fleet.wire.errors import UserError
-from fleet.mission.spec import RunSpec, write_spec
-from fleet.mission.options import add_scenario_args, network_from_args, scenario_from_args
-from fleet.cli.progress import Progress
-from fleet.runtime.supervisor import ChildFailed, Supervisor
 from fleet.wire.zconfig import check_endpoint, free_port
 
 READY_TIMEOUT_S = 30.0

@@ -4,13 +4,12 @@ from __future__ import annotations
 import argparse
 import sys
 
-from fleet.mission.results import default_max_ticks, show_summary
-from fleet.wire.errors import UserError
-from fleet.mission.options import (add_scenario_args, check_faults, network_from_args, parse_faults,
-                           scenario_from_args)
 from fleet.cli.progress import Progress
+from fleet.mission.options import add_scenario_args, check_faults, network_from_args, parse_faults, scenario_from_args
+from fleet.mission.results import default_max_ticks, show_summary
 from fleet.mission.scenario import builtin_names, load_scenario
 from fleet.runtime.sim import FleetSim
+from fleet.wire.errors import UserError
 
 
 def register(sub: argparse._SubParsersAction) -> None:

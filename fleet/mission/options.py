@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import argparse
 
-from fleet.wire.errors import UserError
 from fleet.mission.scenario import Scenario, from_mapf, load_scenario
 from fleet.mission.spec import SpecAction
+from fleet.wire.errors import UserError
 from netem.loss import LinkSpec, LossNetwork, LossSpecError
 
 DEFAULT_SCENARIO = "paper-n4"

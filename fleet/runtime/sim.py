@@ -10,13 +10,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import replace
 
-from fleet.wire import keys, protocol
 from fleet.mission.configs import robot_configs
-from fleet.wire.records import decision_message
 from fleet.mission.results import Fault, SimResult, end_verdict
+from fleet.mission.scenario import Scenario
 from fleet.safety.ledger import Ledger
 from fleet.safety.monitor import check_tick
-from fleet.mission.scenario import Scenario
+from fleet.wire import keys, protocol
+from fleet.wire.records import decision_message
 from netem.loss import LossNetwork, fan_out, merge_arrivals
 from netem.settings import deterministic
 from robot_agent.grid import heading_angle

@@ -10,7 +10,9 @@ import random
 from collections import deque
 
 import pytest
-from hypothesis import assume, given, settings, strategies as st
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+from strategies import grids
 
 from robot_agent.abstraction import Input, intended
 from robot_agent.grid import GridMap
@@ -18,8 +20,6 @@ from robot_agent.memory import TickNews, reach_view, update_memory, virtual_pack
 from robot_agent.packet import Packet, encode_packet
 from robot_agent.reach import reach_set, reach_table
 from robot_agent.step import BETA, RobotConfig, RobotState, step
-
-from strategies import grids
 
 CORRIDOR = GridMap.from_rows(["........"])  # 8 x 1: (0, 0) .. (7, 0)
 

@@ -7,8 +7,8 @@ from itertools import combinations, permutations, product
 
 import pytest
 
-from fleet.bench.states import fig10_rows
 from fleet.bench.composed import compose, composed_controller, input_digits, local_model, rollout, synthesise
+from fleet.bench.states import fig10_rows
 from fleet.mission.scenario import load_scenario
 from robot_agent.controller import DijkstraController
 from robot_agent.grid import GridMap

@@ -6,9 +6,10 @@ from pathlib import Path
 import pytest
 
 from fleet.cli.main import main
-from fleet.wire.errors import UserError
 from fleet.mission.scenario import MAPS_DIR as MAPS
 from fleet.mission.scenario import builtin_names, from_mapf, load_scenario, parse_scenario
+from fleet.wire.errors import UserError
+
 BASE = '''
 name = "t"
 map = """

@@ -27,19 +27,19 @@ import random
 from dataclasses import dataclass, field, replace
 
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import fleet.runtime.sim
+from fleet.mission.configs import robot_configs
 from fleet.mission.scenario import RobotSpec, Scenario, validate
 from fleet.runtime.sim import FleetSim
-from fleet.mission.configs import robot_configs
 from netem.loss import LinkSpec, LossNetwork
 from robot_agent.abstraction import Input, intended
 from robot_agent.grid import GridMap, heading_vector
 from robot_agent.packet import assemble_inbox
 from robot_agent.rng import tick_rng
 from robot_agent.step import RobotState, step
-
 
 # ---------------------------------------------------------------------------------------------
 # scenarios and networks

@@ -6,7 +6,6 @@ import subprocess
 import sys
 
 import pytest
-
 from tap import fleet_argv, new_prefix, processes_mentioning
 
 

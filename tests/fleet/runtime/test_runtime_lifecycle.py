@@ -14,9 +14,9 @@ import sys
 import time
 
 import pytest
+from tap import Tap, alive_pids, children_of, fleet_argv, new_prefix, processes_mentioning
 
 from fleet.wire import protocol
-from tap import Tap, alive_pids, children_of, fleet_argv, new_prefix, processes_mentioning
 from fleet.wire.zconfig import free_port
 from robot_agent.abstraction import Input
 

@@ -8,13 +8,13 @@ from __future__ import annotations
 import argparse
 
 import pytest
+from tap import alive_pids, new_prefix, processes_mentioning, run_fleet
 
 from fleet.mission.options import add_scenario_args, network_from_args, scenario_from_args
+from fleet.mission.results import default_max_ticks
 from fleet.mission.scenario import MAPS_DIR as MAPS
 from fleet.mission.scenario import load_scenario
-from fleet.mission.results import default_max_ticks
 from fleet.runtime.sim import FleetSim
-from tap import alive_pids, new_prefix, processes_mentioning, run_fleet
 
 R_D = load_scenario("paper-n3").r_d
 

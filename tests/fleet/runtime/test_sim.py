@@ -4,16 +4,15 @@ from __future__ import annotations
 import random
 
 import pytest
-from hypothesis import assume, given, settings, strategies as st
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+from strategies import grids
 
 from fleet.mission.scenario import RobotSpec, Scenario, load_scenario, validate
 from fleet.runtime.sim import FleetSim
 from netem.loss import LinkSpec, LossNetwork
 from robot_agent.controller import DijkstraController
 from robot_agent.grid import GridMap
-
-from strategies import grids
-
 
 RULES = ["reach", "strict"]
 

@@ -5,7 +5,8 @@ from dataclasses import asdict
 
 import msgpack
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
 from fleet.wire import protocol
 
