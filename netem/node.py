@@ -20,14 +20,12 @@ import enum
 import heapq
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import NamedTuple
 
 from fleet.wire import keys, protocol
+from fleet.wire.sansio import INFO, WARNING, LogLine, Out, Shutdown, Wake
 from netem.loss import LossNetwork, Row, fan_out, merge_arrivals
 from netem.settings import NetemSettings, SettingsError
 from robot_agent.packet import PacketError, decode_packet
-
-INFO, WARNING = 20, 30  # the numeric levels of the logging module
 
 
 class Source(enum.Enum):
@@ -56,30 +54,6 @@ class Received:
     source: Source
     payload: bytes
     key: str = ""
-
-
-@dataclass(frozen=True)
-class Wake:
-    """Time passed (the driver's wait ended): deliver the copies that are due."""
-
-
-@dataclass(frozen=True)
-class Shutdown:
-    """The driver is ending (stop message or signal): log the totals."""
-
-
-class Out(NamedTuple):
-    """One message to put: a key relative to the run's prefix and its encoded payload."""
-
-    key: str
-    payload: bytes
-
-
-class LogLine(NamedTuple):
-    """One line for the driver's log (``level`` as in :mod:`logging`)."""
-
-    level: int
-    text: str
 
 
 @dataclass(frozen=True)

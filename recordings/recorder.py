@@ -9,11 +9,14 @@ run without the scenario file.
 
 Zenoh delivers samples on its own threads; they are queued and written by the main thread only.
 Every ``world/tick`` closes the previous tick's chunk and flushes it to the OS (``--fsync`` also to
-the disk), and so does a quiet spell of ``IDLE_FLUSH_S``: a SIGKILL loses at most the tick in
-progress.  SIGTERM or SIGINT, or a ``fleet/control`` stop message (after a short grace for late
+the disk), and so does a quiet spell of ``IDLE_FLUSH_S`` (``recordings.node``): a SIGKILL loses at
+most the tick in progress.  SIGTERM or SIGINT, or a ``fleet/control`` stop message (after a short grace for late
 samples such as the summary), end the recording cleanly: a complete, indexed file, then the Zenoh
 session is closed.  The liveliness token ``<P>/alive/recorder`` tells the supervisor it is
 subscribed.
+
+Every decision above is made by the sans-IO :class:`recordings.node.RecorderNode`; this module is
+only its Zenoh driver (the subscription in, the writer's calls out, the clocks, the signals).
 """
 from __future__ import annotations
 
@@ -24,15 +27,15 @@ import sys
 import time
 from types import FrameType
 
-from fleet.wire import keys, protocol
 from fleet.wire.errors import UserError
 from fleet.mission.options import add_scenario_args, network_from_args, scenario_from_args
+from recordings.node import (LISTENING, Close, Effect, Event, FlushTick, Received, RecorderNode, Shutdown, Signal,
+                             Wake, Write, extra_metadata)
 from recordings.writer import COMPRESSIONS, McapRecorder, default_path, run_metadata
 
 DEFAULT_PREFIX = "fleet"
-IDLE_FLUSH_S = 0.25   # flush a partial tick after this long without samples (realtime runs)
-STOP_GRACE_S = 0.5    # after a stop message, keep writing until the fleet has been quiet this long
-CONTROL_STOP = "fleet/control stop"
+POLL_S = 0.05  # the longest wait for a sample before the node gets a Wake
+WAKE = Wake()
 
 
 def add_record_args(p: argparse.ArgumentParser) -> None:
@@ -56,16 +59,6 @@ def add_record_args(p: argparse.ArgumentParser) -> None:
     add_scenario_args(p)
 
 
-def _extra_meta(items: list[str]) -> dict[str, str]:
-    out = {}
-    for it in items:
-        k, sep, v = it.partition("=")
-        if not sep or not k:
-            raise UserError("--meta", f"expected KEY=VALUE, got {it!r}")
-        out[k] = v
-    return out
-
-
 def zenoh_session(mode: str, connect: list[str], listen: list[str], config_file: str | None):
     """A Zenoh session (``fleet.wire.zconfig``); a session that cannot open is bad input (exit 2)."""
     from fleet.wire.zconfig import open_session
@@ -78,65 +71,70 @@ def zenoh_session(mode: str, connect: list[str], listen: list[str], config_file:
 
 
 class Recorder:
-    """Subscribes to a prefix and writes what arrives; :meth:`run` returns when stopped."""
+    """The Zenoh driver of one :class:`recordings.node.RecorderNode`: it only moves bytes.
+
+    The subscription enqueues ``Received`` events stamped with their receive time; the main
+    thread hands each to the node with the monotonic clock (or a ``Wake`` when none came within
+    the wait) and carries out the effects on the writer.  :meth:`run` returns when the node stops
+    listening; :meth:`finish` hands it the samples that arrived meanwhile and closes the file.
+    """
 
     def __init__(self, writer: McapRecorder, prefix: str) -> None:
-        self.writer, self.prefix = writer, prefix.strip("/")
-        self.samples: queue.SimpleQueue[tuple[str, bytes, int]] = queue.SimpleQueue()
-        self.stop_requested = False
-        self.stop_reason = ""
+        self.writer, self.node = writer, RecorderNode(prefix)
+        self.samples: queue.SimpleQueue[Received] = queue.SimpleQueue()
+        self.signalled = ""  # set by the signal handler, handed to the node by the main loop
 
-    def on_sample(self, sample) -> None:  # zenoh thread
-        self.samples.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+    @property
+    def stop_reason(self) -> str:
+        return self.node.stop_reason
 
-    def request_stop(self, reason: str) -> None:
-        if not self.stop_requested:
-            self.stop_requested, self.stop_reason = True, reason
+    def on_sample(self, sample) -> None:  # zenoh thread: the receive time is the log time
+        self.samples.put(Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
-    def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
-        topic = keys.topic_of(self.prefix, key)  # the subscription is <prefix>/**
-        if topic == keys.ALIVE or topic.startswith("foxglove/"):
-            return  # foxglove/* is derived by the writer itself (e.g. from a replay being recorded)
-        self.writer.write(topic, payload, recv_ns)
-        if topic == keys.CONTROL:
-            try:
-                msg = protocol.decode(payload)
-            except protocol.MessageError:
-                return
-            if isinstance(msg, protocol.Control) and msg.command == "stop":
-                self.request_stop(CONTROL_STOP)
+    def request_stop(self, reason: str) -> None:  # signal handler: the loop tells the node
+        self.signalled = self.signalled or reason
 
     def run(self) -> None:
-        """Write samples until a stop: at once for a signal (after what is queued, at most
-        ``STOP_GRACE_S`` more), after ``STOP_GRACE_S`` of quiet for a stop message."""
-        last = time.monotonic()
-        stop_at: float | None = None
-        while True:
-            now = time.monotonic()
-            if self.stop_requested and stop_at is None:
-                stop_at = now
-            if stop_at is not None and self.stop_reason != CONTROL_STOP and now - stop_at >= STOP_GRACE_S:
-                return
+        """Feed samples to the node until it stops listening (a signal or a stop message)."""
+        told = False
+        while self.node.phase in LISTENING:
+            if self.signalled and not told:
+                told = True
+                self._apply(self.node.handle(Signal(self.signalled), time.monotonic()))
             try:
-                key, payload, recv_ns = self.samples.get(timeout=0.05)
+                event: Event = self.samples.get(timeout=self._timeout())
             except queue.Empty:
-                now = time.monotonic()
-                if now - last >= IDLE_FLUSH_S:
-                    self.writer.end_tick()
-                if stop_at is not None and (self.stop_reason != CONTROL_STOP or now - last >= STOP_GRACE_S):
-                    return
-                continue
-            last = time.monotonic()
-            self.handle(key, payload, recv_ns)
+                event = WAKE
+            self._apply(self.node.handle(event, time.monotonic()))
+
+    def finish(self) -> None:
+        """After unsubscribing: write the samples that arrived meanwhile, then close the file."""
+        while True:
+            try:
+                event = self.samples.get_nowait()
+            except queue.Empty:
+                break
+            self._apply(self.node.handle(event, time.monotonic()))
+        self._apply(self.node.handle(Shutdown(), time.monotonic()))
+
+    def _timeout(self) -> float:
+        due = self.node.next_deadline()
+        return POLL_S if due is None else max(0.0, min(POLL_S, due - time.monotonic()))
+
+    def _apply(self, effects: list[Effect]) -> None:
+        for e in effects:
+            if isinstance(e, Write):
+                self.writer.write(e.topic, e.payload, e.log_time_ns, e.publish_time_ns)
+            elif isinstance(e, FlushTick):
+                self.writer.end_tick()
+            elif isinstance(e, Close):
+                self.writer.close()
 
 
 def cmd_record(args: argparse.Namespace) -> int:
     sc = scenario_from_args(args)
     net = network_from_args(args, sc)
-    extra = _extra_meta(args.meta)
-    extra["prefix"] = args.prefix
-    if args.command_line:
-        extra["command_line"] = args.command_line
+    extra = extra_metadata(args.meta, args.prefix, args.command_line)
     out = args.out or str(default_path(sc.name))
     meta = run_metadata(sc, args.shield, args.seed, net, args.source,
                         completeness=getattr(args, "completeness", "reach"), **extra)
@@ -144,31 +142,27 @@ def cmd_record(args: argparse.Namespace) -> int:
     writer: McapRecorder | None = None
     old = {}
     try:
+        # the node decides every tick's flush (FlushTick), so the writer does not flush by itself
         writer = McapRecorder(out, meta, sc.source, compression=args.compression,
-                              foxglove_channels=not args.no_foxglove, flush_every_tick=True, fsync=args.fsync)
+                              foxglove_channels=not args.no_foxglove, flush_every_tick=False, fsync=args.fsync)
         rec = Recorder(writer, args.prefix)
 
         def on_signal(signum: int, _frame: FrameType | None) -> None:
             rec.request_stop(signal.Signals(signum).name)
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-        sub = session.declare_subscriber(keys.full(args.prefix, "**"), rec.on_sample)
-        token = session.liveliness().declare_token(keys.full(args.prefix, keys.alive(keys.RECORDER)))
+        sub = session.declare_subscriber(rec.node.subscription(), rec.on_sample)
+        token = session.liveliness().declare_token(rec.node.token())
         print(f"recorder: recording {args.prefix}/** to {out}", file=sys.stderr, flush=True)
         rec.run()
         token.undeclare()
         sub.undeclare()
-        while True:  # samples that arrived while undeclaring
-            try:
-                rec.handle(*rec.samples.get_nowait())
-            except queue.Empty:
-                break
+        rec.finish()  # the samples that arrived while undeclaring, then Close
     finally:
         if writer is not None:
             writer.close()
         session.close()
         for s, h in old.items():
             signal.signal(s, h)
-    print(f"recorder: {writer.count} messages, {writer.ticks} ticks written to {out} "
-          f"(stopped by {rec.stop_reason or 'end'})", file=sys.stderr, flush=True)
+    print(rec.node.report(out), file=sys.stderr, flush=True)
     return 0

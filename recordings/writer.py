@@ -10,10 +10,11 @@ origin, starts and targets, package versions and the command line; the scenario 
 attached as ``scenario.toml``.
 
 Next to the raw channels the writer adds the JSON ``foxglove/*`` channels derived from them
-(:mod:`recordings.foxglove`), so one file serves the project's tools and Foxglove alike.  For live
-recordings (``flush_every_tick``) every tick's messages go into their own chunk, written and
-flushed to the OS when the next ``world/tick`` arrives: a killed recorder loses at most the tick
-in progress, and ``fleet recover`` salvages the rest.
+(:mod:`recordings.foxglove`), so one file serves the project's tools and Foxglove alike.  The live
+recorder (:mod:`recordings.node` decides, :meth:`end_tick` carries it out) closes every tick's
+chunk and flushes it to the OS when the next ``world/tick`` arrives: a killed recorder loses at
+most the tick in progress, and ``fleet recover`` salvages the rest.  ``flush_every_tick`` does
+the same inside the writer for callers without a node.
 """
 from __future__ import annotations
 

@@ -19,10 +19,10 @@ import enum
 import hashlib
 from collections import Counter
 from dataclasses import dataclass, replace
-from typing import NamedTuple
 
 from fleet.wire import keys, protocol
 from fleet.wire.records import decision_message
+from fleet.wire.sansio import ERROR, INFO, WARNING, LogLine, Out, Shutdown
 from robot_agent.abstraction import State
 from robot_agent.memory import NO_NEWS, TickNews
 from robot_agent.packet import Packet, PacketError, decode_packet, encode_packet
@@ -30,7 +30,6 @@ from robot_agent.rng import tick_rng
 from robot_agent.step import ALPHA, RobotConfig, RobotState, StepResult, step
 
 REJECT_LOG_S = 1.0  # at most one summary line of rejected packets per this many seconds
-INFO, WARNING, ERROR = 20, 30, 40  # the numeric levels of the logging module
 
 
 class Source(enum.Enum):
@@ -56,25 +55,6 @@ class Received:
 
     source: Source
     payload: bytes
-
-
-@dataclass(frozen=True)
-class Shutdown:
-    """The driver is ending (stop message or signal): flush the summary lines."""
-
-
-class Out(NamedTuple):
-    """One message to put: a key relative to the run's prefix and its encoded payload."""
-
-    key: str
-    payload: bytes
-
-
-class LogLine(NamedTuple):
-    """One line for the driver's log (``level`` as in :mod:`logging`)."""
-
-    level: int
-    text: str
 
 
 def state_digest(state: RobotState, pending: list[bytes], k: int | None = None) -> int:

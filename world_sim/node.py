@@ -26,7 +26,6 @@ import math
 import statistics
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import NamedTuple
 
 from fleet.mission.configs import robot_configs
 from fleet.mission.results import SimResult, end_verdict, percentile
@@ -34,6 +33,7 @@ from fleet.mission.scenario import Scenario
 from fleet.safety.ledger import Ledger
 from fleet.safety.monitor import Violation, check_tick
 from fleet.wire import keys, protocol
+from fleet.wire.sansio import ERROR, WARNING, LogLine, Out, Shutdown, Wake
 from netem.settings import deterministic
 from robot_agent.abstraction import Input, State
 from robot_agent.memory import REACH, STRICT
@@ -43,7 +43,6 @@ from world_sim.model import World, WorldTickReport
 
 CMD_FRACTION = 0.5  # realtime: commands must arrive within this fraction of a tick
 GONE_GRACE_S = 0.5  # a vanished component aborts the run unless a stop message follows this soon
-WARNING, ERROR = 30, 40  # the numeric levels of the logging module
 
 
 class Source(enum.Enum):
@@ -86,31 +85,7 @@ class Alive:
     up: bool
 
 
-@dataclass(frozen=True)
-class Wake:
-    """Time passed (the driver's wait ended): apply the deadlines that are due."""
-
-
-@dataclass(frozen=True)
-class Shutdown:
-    """The driver was asked to stop (a signal): end the run with its summary."""
-
-
 Event = Received | Alive | Wake | Shutdown
-
-
-class Out(NamedTuple):
-    """One message to put: a key relative to the run's prefix and its encoded payload."""
-
-    key: str
-    payload: bytes
-
-
-class LogLine(NamedTuple):
-    """One line for the driver's log (``level`` as in :mod:`logging`)."""
-
-    level: int
-    text: str
 
 
 class RunAborted(Exception):

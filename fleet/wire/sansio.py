@@ -1,0 +1,36 @@
+"""The vocabulary between a node's sans-IO core and its Zenoh driver (docs/runtime.md).
+
+A core's ``handle(event, now)`` returns :class:`Out` messages for the driver to put, and keeps
+:class:`LogLine` records for the driver to log; :class:`Wake` tells it that time passed (its
+``next_deadline()`` came), :class:`Shutdown` that the driver is ending (a stop or a signal).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+INFO, WARNING, ERROR = 20, 30, 40  # the numeric levels of the logging module
+
+
+class Out(NamedTuple):
+    """One message to put: a key relative to the run's prefix and its encoded payload."""
+
+    key: str
+    payload: bytes
+
+
+class LogLine(NamedTuple):
+    """One line for the driver's log (``level`` as in :mod:`logging`)."""
+
+    level: int
+    text: str
+
+
+@dataclass(frozen=True)
+class Wake:
+    """Time passed: the driver's wait for the core's ``next_deadline()`` ended."""
+
+
+@dataclass(frozen=True)
+class Shutdown:
+    """The driver is ending (a stop message or a signal): the core settles its last accounts."""
