@@ -22,7 +22,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 from fleet.wire import keys, protocol
-from fleet.wire.sansio import INFO, WARNING, LogLine, Out, Shutdown, Wake
+from fleet.wire.sansio import INFO, WARNING, LogLine, Out, Received, Shutdown, Wake
 from netem.loss import LossNetwork, Row, fan_out, merge_arrivals
 from netem.settings import NetemSettings, SettingsError
 from robot_agent.packet import PacketError, decode_packet
@@ -45,15 +45,6 @@ class RelayPhase(enum.Enum):
     COLLECTING = "collecting"    # lock-step: gathering tick ``tick``'s packet of every robot
     FORWARDING = "forwarding"    # realtime: in the world's tick ``tick``, copies go as they are due
     STOPPED = "stopped"          # a stop message came: nothing more is decided
-
-
-@dataclass(frozen=True)
-class Received:
-    """A message's bytes as they came off one subscription, with its relative key."""
-
-    source: Source
-    payload: bytes
-    key: str = ""
 
 
 @dataclass(frozen=True)

@@ -18,11 +18,11 @@ from __future__ import annotations
 import enum
 import hashlib
 from collections import Counter
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 from fleet.wire import keys, protocol
 from fleet.wire.records import decision_message
-from fleet.wire.sansio import ERROR, INFO, WARNING, LogLine, Out, Shutdown
+from fleet.wire.sansio import ERROR, INFO, WARNING, LogLine, Out, Received, Shutdown
 from robot_agent.abstraction import State
 from robot_agent.memory import NO_NEWS, TickNews
 from robot_agent.packet import Packet, PacketError, decode_packet, encode_packet
@@ -47,14 +47,6 @@ class RobotPhase(enum.Enum):
     WAITING_FOR_TICK = "waiting for tick"        # needs Tick(k), Poses(k) (+ final inbox k-1)
     STEPPED_AWAITING_MOTION = "awaiting motion"  # stepped tick k, needs Poses(k+1) to announce
     STOPPED = "stopped"                          # a stop message came: nothing more is decided
-
-
-@dataclass(frozen=True)
-class Received:
-    """A message's bytes as they came off one subscription."""
-
-    source: Source
-    payload: bytes
 
 
 def state_digest(state: RobotState, pending: list[bytes], k: int | None = None) -> int:

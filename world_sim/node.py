@@ -33,7 +33,7 @@ from fleet.mission.scenario import Scenario
 from fleet.safety.ledger import Ledger
 from fleet.safety.monitor import Violation, check_tick
 from fleet.wire import keys, protocol
-from fleet.wire.sansio import ERROR, WARNING, LogLine, Out, Shutdown, Wake
+from fleet.wire.sansio import ERROR, WARNING, LogLine, Out, Received, Shutdown, Wake
 from netem.settings import deterministic
 from robot_agent.abstraction import Input, State
 from robot_agent.memory import REACH, STRICT
@@ -66,15 +66,6 @@ class WorldPhase(enum.Enum):
     WAITING_FOR_CLOCK = "waiting for the clock"        # realtime: tick k is due at a wall time
     LAST_DELIVERY = "last delivery"                    # lock-step: counting the last tick's fates
     FINISHED = "finished"                              # the summary is out; nothing more is decided
-
-
-@dataclass(frozen=True)
-class Received:
-    """A message's bytes as they came off one subscription, with its relative key."""
-
-    source: Source
-    payload: bytes
-    key: str = ""
 
 
 @dataclass(frozen=True)
