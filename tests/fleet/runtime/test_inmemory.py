@@ -1,0 +1,199 @@
+"""The in-memory driver of the node cores (fleet.runtime.inmemory) against ``fleet sim``.
+
+The world, relay and robot cores on an in-memory bus give ``fleet sim``'s run: the same cell
+paths, overrides, packet fates, end verdict and violations, for the shipped scenarios and for
+random small ones.  The clock is fake: nothing here waits on the wall clock.
+"""
+from __future__ import annotations
+
+import random
+
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+from strategies import grids
+
+from fleet.mission.results import default_max_ticks
+from fleet.mission.scenario import RobotSpec, Scenario, from_mapf, load_scenario, validate
+from fleet.mission.spec import RunSpec
+from fleet.runtime.inmemory import InMemoryFleet, key_matches
+from fleet.runtime.sim import FleetSim
+from fleet.wire import keys, protocol
+from netem.loss import LinkSpec, LossNetwork
+from robot_agent.controller import DijkstraController
+from robot_agent.grid import GridMap
+
+SHIELDS = ["alpha", "beta"]
+RULES = ["reach", "strict"]
+DROPS = [0.0, 0.5]
+SEEDS = [1]
+AGREE = ("ticks", "arrived", "all_arrived", "deadlock", "stalled", "completeness", "full_knowledge",
+         "shield_overrides", "avoidance_trajectories", "packets_sent", "packets_dropped", "packets_late",
+         "makespan", "sum_of_costs", "collisions", "violations")
+
+
+def network(seed: int, drop: float) -> LossNetwork:
+    return LossNetwork(seed, LinkSpec(drop=drop), deadline_s=1.0)
+
+
+def both(sc: Scenario, shield: str, completeness: str, drop: float, seed: int,
+         max_ticks: int | None = None) -> tuple[dict, FleetSim]:
+    """The in-memory summary and the FleetSim that ran the same options."""
+    mt = max_ticks if max_ticks is not None else default_max_ticks(sc)
+    s = InMemoryFleet(sc, shield, completeness, seed, network(seed, drop), max_ticks=mt).run()
+    sim = FleetSim(sc, shield, network(seed, drop), seed, completeness=completeness)
+    sim.run(mt)
+    return s, sim
+
+
+def assert_agree(s: dict, sim: FleetSim) -> None:
+    ref = sim.result
+    assert {int(i): [tuple(c) for c in p] for i, p in s["paths"].items()} == ref.paths
+    rs = ref.summary()
+    for k in AGREE:
+        assert s[k] == rs[k], (k, s[k], rs[k])
+    assert s["cycle"] == ref.cycle
+    assert {int(i): tuple(f["cell"]) for i, f in s["final"].items()} == {i: r.cell for i, r in sim.states.items()}
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("drop", DROPS)
+@pytest.mark.parametrize("completeness", RULES)
+@pytest.mark.parametrize("shield", SHIELDS)
+@pytest.mark.parametrize("scenario", ["paper-n3", "paper-n4", "narrow-passage"])
+def test_the_cores_in_memory_give_the_run_of_fleet_sim(scenario: str, shield: str, completeness: str,
+                                                        drop: float, seed: int) -> None:
+    s, sim = both(load_scenario(scenario), shield, completeness, drop, seed)
+    assert_agree(s, sim)
+    assert s["world"] == "kinematic" and not s["realtime"]
+    assert s["end"] in ("arrived", "max-ticks", "deadlock")
+
+
+@st.composite
+def fleets(draw) -> Scenario:
+    """Random small scenarios (tests/fleet/runtime/test_sim.py's strategy)."""
+    grid: GridMap = draw(grids(min_side=3, max_side=7, max_obstacle_ratio=0.3))
+    free = grid.free_cells()
+    assume(len(free) >= 3)
+    n = draw(st.integers(1, min(6, len(free) - 1)))
+    rng = random.Random(draw(st.integers(0, 2**32)))
+    starts, targets = rng.sample(free, n), rng.sample(free, n)
+    specs = tuple(RobotSpec(i + 1, s, rng.randrange(4), t) for i, (s, t) in enumerate(zip(starts, targets)))
+    for r in specs:
+        assume(DijkstraController(grid, r.target).distance((r.start, r.heading)) >= 0)
+    sc = Scenario("prop", grid, specs)
+    validate(sc)
+    return sc
+
+
+@pytest.mark.parametrize("completeness", RULES)
+@pytest.mark.parametrize("shield", SHIELDS)
+@settings(max_examples=12, deadline=None)
+@given(sc=fleets(), drop=st.sampled_from([0.0, 0.1, 0.3, 0.5, 0.9]), seed=st.integers(0, 10**6))
+def test_random_fleets_in_memory_agree_with_fleet_sim(shield: str, completeness: str, sc: Scenario,
+                                                      drop: float, seed: int) -> None:
+    s, sim = both(sc, shield, completeness, drop, seed, max_ticks=150)
+    assert_agree(s, sim)
+
+
+@pytest.mark.parametrize("completeness", RULES)
+def test_late_packets_and_duplicates_agree(completeness: str) -> None:
+    """Delay past the tick (late copies kept under reach), jitter, duplicates, a cut link."""
+    sc = load_scenario("paper-n4")
+
+    def net() -> LossNetwork:
+        n = LossNetwork(3, LinkSpec(drop=0.1, delay_s=0.8, jitter_s=0.6, duplicate=0.2), deadline_s=1.0)
+        n.set_link(2, 1, LinkSpec(drop=1.0))
+        return n
+
+    mt = 200
+    s = InMemoryFleet(sc, "beta", completeness, 3, net(), max_ticks=mt).run()
+    sim = FleetSim(sc, "beta", net(), 3, completeness=completeness)
+    sim.run(mt)
+    assert_agree(s, sim)
+    assert s["packets_late"] > 0
+
+
+def test_32_robots_on_random_32_32_20_agree() -> None:
+    sc = from_mapf("random-32-32-20.map", "random-32-32-20-random-1.scen", 32, 0)
+    s, sim = both(sc, "beta", "reach", 0.2, 0)
+    assert_agree(s, sim)
+
+
+def test_a_run_spec_gives_the_same_run_as_its_options() -> None:
+    sc = load_scenario("paper-n3")
+    net = network(5, 0.3)
+    spec = RunSpec(sc, "beta", "strict", 5, net.describe(), max_ticks=80)
+    s = InMemoryFleet.from_spec(spec).run()
+    sim = FleetSim(sc, "beta", network(5, 0.3), 5, completeness="strict")
+    sim.run(80)
+    assert_agree(s, sim)
+    with pytest.raises(ValueError, match="lock-step"):
+        InMemoryFleet.from_spec(RunSpec(sc, "beta", "strict", 5, net.describe(), realtime=True))
+
+
+def test_the_sink_sees_every_message_on_the_bus_in_tick_order() -> None:
+    sc = load_scenario("paper-n4")
+    got: list[tuple[str, bytes, int]] = []
+    fleet = InMemoryFleet(sc, "alpha", "reach", 0, network(0, 0.0), sink=lambda k, b, t: got.append((k, b, t)))
+    s = fleet.run()
+    assert len(got) == fleet.messages
+    ticks = [protocol.decode(b).tick for k, b, _ in got if k == keys.TICK]
+    assert ticks == list(range(s["ticks"]))
+    assert [t for _, _, t in got] == sorted(t for _, _, t in got)
+    assert protocol.decode(got[-2][1]).summary == s and got[-1][0] == keys.CONTROL
+    digests = [k for k, _, _ in got if k.endswith("/digest")]
+    assert len(digests) == len(sc.robots) * s["ticks"]  # shield alpha: one per robot per tick
+
+
+def test_a_recording_of_the_in_memory_run_verifies(tmp_path) -> None:
+    from recordings.model import load
+    from recordings.reader import scan
+    from recordings.verify import verify
+    from recordings.writer import McapRecorder, run_metadata
+    sc = load_scenario("paper-n3")
+    net = network(2, 0.2)
+    path = tmp_path / "run.mcap"
+    writer = McapRecorder(path, run_metadata(sc, "beta", 2, net, "in-memory", completeness="reach"), sc.source,
+                          flush_every_tick=False)
+    s = InMemoryFleet(sc, "beta", "reach", 2, net, recorder=writer).run()
+    assert writer.closed
+    c = scan(path)
+    assert c.complete
+    counts = c.channel_counts()
+    assert counts[keys.TICK] == s["ticks"] and counts[keys.SUMMARY] == 1
+    assert counts[keys.DELIVERY] == s["ticks"]
+    summary = next(m for m in c.messages if m.topic == keys.SUMMARY)
+    assert protocol.decode(summary.data).summary == s
+    assert [m.log_time for m in c.messages] == sorted(m.log_time for m in c.messages)
+    report = verify(load(path))
+    assert report.ok, report.findings
+
+
+def test_a_component_that_never_comes_up_aborts_on_the_fake_clock() -> None:
+    """No robot-2 on the bus: the world's ready timeout passes on the fake clock, not the wall."""
+    fleet = InMemoryFleet(load_scenario("paper-n3"), "beta", "reach", 0, network(0, 0.0), ready_timeout=30.0)
+    fleet.cores = [c for c in fleet.cores if c.name != "robot-2"]
+    s = fleet.run()
+    assert s["end"].startswith("aborted") and "robot-2" in s["end"] and s["ticks"] == 0
+    assert fleet.now >= 30.0
+
+
+def test_a_robot_that_goes_silent_stalls_the_run_on_the_fake_clock() -> None:
+    """robot-3 stops answering after tick 2: the stall timeout ends the run as aborted."""
+    fleet = InMemoryFleet(load_scenario("paper-n3"), "beta", "reach", 0, network(0, 0.0), stall_timeout=5.0)
+    r3 = next(c for c in fleet.cores if c.name == "robot-3")
+    real = r3.node.handle
+    r3.node.handle = lambda ev, now: real(ev, now) if fleet.world_node.k <= 2 else []
+    s = fleet.run()
+    assert s["end"].startswith("aborted: no progress for 5 s") and s["ticks"] == 3
+
+
+@pytest.mark.parametrize("pattern, key, ok", [
+    ("robot/*/packet", "robot/3/packet", True), ("robot/*/packet", "robot/3/cmd", False),
+    ("robot/2/delivered", "robot/2/delivered", True), ("robot/2/delivered", "robot/12/delivered", False),
+    ("world/tick", "world/tick", True), ("world/tick", "world/tick/x", False),
+    ("**", "robot/1/packet", True), ("**", "fleet/control", True), ("robot/**", "robot", True),
+])
+def test_key_expressions_match_as_zenoh_does(pattern: str, key: str, ok: bool) -> None:
+    assert key_matches(pattern, key) is ok
