@@ -132,6 +132,7 @@ class CheckOptions:
     max_depth: int | None = None
     liveness: bool = True
     stop_at_violation: bool = True
+    reduce: bool = True           # reach: the union age cap and dead packet fields (docs/assurance.md)
 
     def validate(self) -> None:
         if self.shield not in (ALPHA, BETA):
@@ -288,6 +289,24 @@ class _Table:
 M32 = (1 << 32) - 1
 
 
+class _LazyLmem:
+    """A canonical monitor memory, rebuilt as ``{robot: {sender: Known}}`` on demand."""
+
+    __slots__ = ("k", "lm_id", "model")
+
+    def __init__(self, model: Model, lm_id: int, k: int) -> None:
+        self.model, self.lm_id, self.k = model, lm_id, k
+
+    def build(self) -> dict[int, dict[int, Known]]:
+        m, k = self.model, self.k
+        lm: dict[int, dict[int, Known]] = {}
+        if m.reach:
+            for i, row in zip(m.roster, m._lm.items[self.lm_id]):
+                if row is not None:
+                    lm[i] = {s: Known(k - 1 - a, c, n, frozenset(b), real) for s, (a, c, n, b, real) in row}
+        return lm
+
+
 class Model:
     """One instance (scenario + options): canonical forms, the tick, the monitor.
 
@@ -310,6 +329,14 @@ class Model:
         self.cap_min = max(1, opts.max_late + 1)
         self.kcap = max([self.cap_min, *self.sat.values()]) + 1
         self.dist = Distances(sc.grid)
+        self._capm: dict[tuple, int] = {}
+        self._dead = self.reach and opts.reduce
+        self._lmemo: dict[tuple, tuple] = {}   # the monitor's Ledger of one tick (see _begin)
+        self._wcells = [(i, c) for i in self.roster for c in sorted(tuple(x) for x in sc.grid.free_cells())]
+        self._wix = {ic: n for n, ic in enumerate(self._wcells)}
+        self._why_s: dict[str, str] = {}
+        self._got = _Table(((),))       # interned deliveries to one robot (concrete, search frame)
+        self._news = _Table()           # interned TickNews
         self.memo: dict[tuple, list[tuple[tuple[float, ...], StepResult]]] = {}
         self.step_calls = 0
         self.memo_hits = 0
@@ -338,15 +365,38 @@ class Model:
 
     # ----- canonical forms -----
     def _cap(self, cell, nxt) -> int:
-        return max(self.cap_min, self.sat.get(tuple(cell), 0), self.sat.get(tuple(nxt), 0))
+        """The age cap of a packet at ``cell``/``nxt``: from this age on nothing that reads the
+        age can tell it from any larger one (see :meth:`_union_saturation`), and no packet still
+        in flight (late by at most K) can be as old (``cap_min = max(1, K + 1)``)."""
+        ck = (cell, nxt)
+        c = self._capm.get(ck)
+        if c is None:
+            c = self._capm[ck] = max(self.cap_min, self._union_saturation(tuple(cell), tuple(nxt)))
+        return c
+
+    def _union_saturation(self, cell, nxt) -> int:
+        """The smallest age ``a`` from which ``Ball(cell, a) u Ball(nxt, a)`` no longer grows:
+        the largest distance from the nearer of the two cells to any cell reachable from either.
+        Both the robot (robot_agent.memory: ``within``/``ball`` of cell and next, ``age == 0``)
+        and the Ledger (``in_reach``, ``tick == k-1``) read an age only through that union and
+        through ``age == 0``, so two ages at or above it (and >= 1) are indistinguishable."""
+        if not self.opts.reduce:
+            return max(self.sat.get(cell, 0), self.sat.get(nxt, 0))
+        far = set(self.dist.ball(cell, 10 ** 6)) | set(self.dist.ball(nxt, 10 ** 6))
+        return max((min(self.dist(cell, x), self.dist(nxt, x)) for x in far), default=0)
 
     def _age(self, tick: int, k: int, kh: int | None, cell, nxt) -> int:
         a = (k - 1 - tick) if kh is None else max(0, kh - 1 - tick)
         return min(a, self._cap(cell, nxt))
 
     def _cpacket(self, p: Packet, k: int, halted: dict[int, int]) -> Packet:
-        return replace(p, tick=self._age(p.tick, k, halted.get(p.sender), p.cell, p.next_cell),
-                       seq=0 if p.seq >= 0 else -1)
+        age = self._age(p.tick, k, halted.get(p.sender), p.cell, p.next_cell)
+        if self._dead:
+            # reach: no receiver reads a packet's heading or arrived flag, and its waiting flag
+            # only while it is fresh (age 0; ages never fall): erased, they merge equal futures
+            return replace(p, tick=age, seq=0 if p.seq >= 0 else -1, heading=0, arrived=False,
+                           waiting=p.waiting and age == 0)
+        return replace(p, tick=age, seq=0 if p.seq >= 0 else -1)
 
     def _rid(self, st: RobotState | None, k: int, halted: dict[int, int]) -> int:
         if st is None:
@@ -411,8 +461,9 @@ class Model:
             p = self._pconc[(pid, k)] = replace(c, tick=k - 1 - c.tick)
         return p
 
-    def decanon(self, key: int, k: int = BASE) -> Joint:
-        """A concrete joint state with canonical form ``key``, at tick ``k``."""
+    def decanon(self, key: int, k: int = BASE, lazy: bool = False) -> Joint:
+        """A concrete joint state with canonical form ``key``, at tick ``k`` (``lazy``: its
+        monitor memory is rebuilt only when first needed, see :meth:`_groups`)."""
         lm_id, halted, used, kc = self._misc.items[(key >> 32) & M32]
         robots = {i: self._concrete_state((key >> self._sh_r[i]) & M32, k) for i in self.roster}
         sensed = {i: self._sdec[(key >> self._sh_s[i]) & self._smask] for i in self.roster}
@@ -420,11 +471,9 @@ class Model:
         for e in self._pn.items[key & M32]:
             off, r, pid = self._pe.items[e]
             pending.append((k + off, r, self._concrete_packet(pid, k)))
-        lm: dict[int, dict[int, Known]] = {}
-        if self.reach:
-            for i, row in zip(self.roster, self._lm.items[lm_id]):
-                if row is not None:
-                    lm[i] = {s: Known(k - 1 - a, c, n, frozenset(b), real) for s, (a, c, n, b, real) in row}
+        lm = _LazyLmem(self, lm_id, k)
+        if not lazy:
+            lm = lm.build()
         return Joint(k, robots, sensed, pending, lm, {i: k for i, _ in halted},
                      dict(zip(self.roster, used)) if used else {}, kc, dict(halted))
 
@@ -499,10 +548,14 @@ class Model:
         out = self.memo[key] = self._branches(i, st, got, sensed, news)
         return out
 
-    def _begin(self, j: Joint, halt: tuple[int, ...], rejoin: tuple[int, ...]):
-        """Start of tick k: the news, the rejoined controllers, the arrivals, the monitor's ledger."""
+    def _begin(self, j: Joint, halt: tuple[int, ...], rejoin: tuple[int, ...], summary: bool = False):
+        """Start of tick k: the news, the rejoined controllers, the arrivals, the monitor's ledger.
+
+        ``summary`` (the search's fast path, see :meth:`_groups`): instead of the Ledger, return
+        ``(why_not of every (robot, free cell) in _wcells order, misc id of the successors)``."""
         k = j.k
-        robots, halted, used, lmem = dict(j.robots), dict(j.halted), dict(j.used), {i: dict(m) for i, m in j.lmem.items()}
+        robots, halted, used = dict(j.robots), dict(j.halted), dict(j.used)
+        lmem = {i: dict(m) for i, m in j.lmem.items()}
         hcap = dict(j.hcap)
         pending = list(j.pending)
         for i in halt:
@@ -548,6 +601,12 @@ class Model:
             for i in self.roster:
                 if i != r and robots[i] is not None and led.mem[i][r].tick <= k_r - 1:
                     led.mem[i][r] = Known(k_r - 1, cell, cell, frozenset(), False)
+        if summary:
+            live = [i for i in self.roster if robots[i] is not None]
+            new_lmem = {i: led.mem[i] for i in live} if self.reach else {}
+            misc = self._misc_id(self._clmem(new_lmem, k + 1, halted), hcap, halted, used, j.kc + 1)
+            why = tuple(self._why_s.setdefault(w, w) for w in (led.why_not(i, c) for i, c in self._wcells))
+            led = (why, misc)
         return robots, halted, used, rest, news, arrivals, led, hcap
 
     def successors(self, j: Joint) -> Iterator[Outcome]:
@@ -625,8 +684,8 @@ class Model:
                     yield Outcome(ch, nxt, viols, results, arrivals, news, sent)
 
     # ----- the search's fast path: factored, deduplicated, on canonical ids -----
-    def _outcomes(self, i: int, st_key, st: RobotState, got: tuple, sensed, news: TickNews,
-                  halted: dict[int, int], hkey: tuple, k1: int, rejoined: bool) -> list[tuple]:
+    def _outcomes(self, i: int, st_key, got_id: int, st: RobotState, got: tuple, sensed, news: TickNews,
+                  news_id: int, halted: dict[int, int], k1: int, rejoined: bool) -> list[tuple]:
         """Robot i's distinct outcomes of one tick, memoised across states (step is pure).
 
         Random branches whose results agree on the successor's canonical robot state and packet
@@ -635,7 +694,7 @@ class Model:
         ``mult`` and the first script (DFS order) as its representative.  Each outcome is
         ``(mult, script, robot bits, moved-state bits, packet id, moved, after, sends)``.
         """
-        mk = (i, st_key, got, sensed, news, hkey, k1)
+        mk = (i, st_key, got_id, sensed, news_id, k1)  # got and news interned (news names the halted)
         hit = self._omemo.get(mk)
         if hit is not None:
             self.memo_hits += 1
@@ -682,32 +741,51 @@ class Model:
         ``(base, multisets, mult, violations, at goal, meta)``: the successors are
         ``base | m`` for ``m`` in ``multisets`` (one per link-fate combination), each standing
         for ``mult`` resolutions (the random branches with equal results)."""
-        j = self.decanon(key)
+        j = self.decanon(key, lazy=True)
         rids = {i: (key >> self._sh_r[i]) & M32 for i in self.roster}
         for halt, rejoin in self._halt_combos(j):
-            yield from self._groups(j, rids, halt, rejoin)
+            yield from self._groups(j, key, rids, halt, rejoin)
 
-    def _groups(self, j: Joint, rids: dict[int, int], halt, rejoin):
+    def _groups(self, j: Joint, key: int, rids: dict[int, int], halt, rejoin):
         k = j.k
         k1 = k + 1
-        robots, halted, used, rest, news, arrivals, led, hcap = self._begin(j, halt, rejoin)
+        lkey = ((key >> 32) & M32, key & M32, halt, tuple((i, j.sensed[i]) for i in rejoin), k)
         roster = self.roster
+        ent = self._lmemo.get(lkey)
+        if ent is None:
+            # Everything of the tick's start is a pure function of lkey: the ids of the state's
+            # monitor memory, halted set, halts used and capped tick (misc) and of its in-flight
+            # multiset, the halts/rejoins with the rejoin cells, and the frame.  Computed once:
+            # the ledger's verdicts, the successors' misc id, the halted/rejoined controllers,
+            # the news, each robot's delivered packets (interned), the entries still in flight.
+            if isinstance(j.lmem, _LazyLmem):
+                j.lmem = j.lmem.build()
+            robots, halted, _used, rest, news, arrivals, (why_tab, misc), _hcap = self._begin(j, halt, rejoin, True)
+            over = tuple((i, robots[i]) for i in halt + rejoin)
+            got_ids = tuple(self._got.add(tuple(arrivals.get(i, ()))) for i in roster)
+            rest_e = tuple(self._entry(at - k1, r, self._pk.add(self._cpacket(p, k1, halted))) for at, r, p in rest)
+            ent = self._lmemo[lkey] = (why_tab, misc, over, halted, news, self._news.add(news), got_ids, rest_e)
+        why_tab, misc, over, halted, news, news_id, got_ids, rest_e = ent
+        robots = j.robots
+        if over:
+            robots = dict(robots)
+            robots.update(over)
+        wix = self._wix
         live = [i for i in roster if robots[i] is not None]
         rej = set(rejoin)
-        hkey = tuple(sorted(halted.items()))
         outs = []
-        for i in live:
+        got_items = self._got.items
+        for n, i in enumerate(roster):
+            if robots[i] is None:
+                continue
             stk = ("rejoined", robots[i]) if i in rej else rids[i]
-            outs.append(self._outcomes(i, stk, robots[i], tuple(arrivals.get(i, ())), j.sensed[i], news,
-                                       halted, hkey, k1, i in rej))
-        new_lmem = {i: led.mem[i] for i in live} if self.reach else {}
-        misc = self._misc_id(self._clmem(new_lmem, k1, halted), hcap, halted, used, j.kc + 1)
+            outs.append(self._outcomes(i, stk, got_ids[n], robots[i], got_items[got_ids[n]], j.sensed[i], news,
+                                       news_id, halted, k1, i in rej))
         fixed = misc << 32
         sensed = j.sensed
         for i in roster:
             if robots[i] is None:
                 fixed |= self._scode[sensed[i]] << self._sh_s[i]
-        rest_e = tuple(self._entry(at - k1, r, self._pk.add(self._cpacket(p, k1, halted))) for at, r, p in rest)
         before = {i: sensed[i][0] for i in roster}
         announced = {i: (robots[i].announced if robots[i] is not None else None) for i in roster}
         stay_bits = {i: self._scode[sensed[i]] << self._sh_s[i] for i in live}
@@ -715,7 +793,6 @@ class Model:
         halted_now = [i for i in roster if robots[i] is None]
         any_halted = bool(halted)
         vmemo: dict[tuple, list[Violation]] = {}
-        why_memo: dict[tuple, str] = {}
         n_live = len(live)
         for picks in product(*outs):
             mult, base = 1, fixed
@@ -746,10 +823,7 @@ class Model:
                     why = {}
                     for i, c in zip(roster, cells):
                         if c != before[i]:
-                            w = why_memo.get((i, c))
-                            if w is None:
-                                w = why_memo[(i, c)] = led.why_not(i, c)
-                            why[i] = w
+                            why[i] = why_tab[wix[(i, c)]]
                     viols = vmemo[cells] = check_tick(k, before, dict(zip(roster, cells)), announced, {}, {}, why)
                 at_goal = not any_halted and all(goal[i](after[i]) for i in roster)
                 plist, flist = self._fates(rest_e, tuple(sent))

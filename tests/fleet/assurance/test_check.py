@@ -11,12 +11,22 @@ from itertools import product
 
 import pytest
 
+from fleet.assurance.check import (
+    BASE,
+    DROP,
+    MUTANTS,
+    CheckOptions,
+    Joint,
+    Model,
+    check,
+    replay_trace,
+    suite_scenario,
+    write_counterexample,
+)
 from fleet.cli import main as cli
-from fleet.assurance.check import (BASE, DROP, MUTANTS, CheckOptions, Joint, Model, check, replay_trace,
-                         suite_scenario, write_counterexample)
+from fleet.mission.configs import robot_configs
 from fleet.safety.ledger import Ledger
 from fleet.safety.monitor import check_tick
-from fleet.mission.configs import robot_configs
 from recordings import verify
 from recordings.model import load
 from robot_agent.step import RobotState, step
@@ -327,3 +337,112 @@ def test_monitor_is_independent_of_the_robot():
                    {1: led.why_not(1, (1, 0))})
     assert [x.kind for x in v] == ["translation with an incomplete inbox"]
     assert DROP == -1
+
+
+# ---------------------------------------------------------------------------------------------
+# the monitor's memory and the age cap (docs/assurance.md, "Reductions")
+# ---------------------------------------------------------------------------------------------
+
+def _keys(model: Model, limit: int) -> list[int]:
+    """The canonical states of ``model`` in BFS order (at most ``limit``), via the fast path."""
+    key0 = model.canon(model.initial())
+    seen, order = {key0}, [key0]
+    for key in order:
+        for base, plist, *_rest in model.groups(key):
+            for p in plist:
+                kk = base | p
+                if kk not in seen and len(order) < limit:
+                    seen.add(kk)
+                    order.append(kk)
+    return order
+
+
+@pytest.mark.parametrize("name,shield,late,halts,limit", [("2x3", "beta", 0, False, 4000),
+                                                         ("2x2", "beta", 1, False, 3000),
+                                                         ("2x2", "alpha", 0, True, 3000)])
+def test_monitor_memory_mirrors_the_robot_memory(name, shield, late, halts, limit):
+    """In every reached state the monitor's rebuilt memory of robot i is exactly the projection
+    of robot i's own memory (newest packet per sender: age, cell, next, blocked, real), and is
+    empty exactly when i is halted.  So it is a function of the robot states: keeping it in the
+    key multiplies no state (and dropping it would merge none); it is kept, because the monitor
+    must stay independent of the robot's own bookkeeping."""
+    model = Model(suite_scenario(name, 2), CheckOptions(shield=shield, completeness="reach", max_late=late,
+                                                        halts=halts))
+    keys = _keys(model, limit)
+    assert len(keys) == limit
+    halted_seen = False
+    for key in keys:
+        lm_id = model._misc.items[(key >> 32) & 0xFFFFFFFF][0]
+        for i, row in zip(model.roster, model._lm.items[lm_id]):
+            st = model._rs.items[(key >> model._sh_r[i]) & 0xFFFFFFFF]
+            if st is None:
+                assert row is None
+                halted_seen = True
+                continue
+            proj = tuple((s, (p.tick, tuple(p.cell), tuple(p.next_cell), tuple(sorted(tuple(c) for c in p.blocked)),
+                              p.seq >= 0)) for s, p in st.memory)
+            assert row == proj
+    assert halted_seen == halts
+
+
+@pytest.mark.parametrize("name,shield,late,mutant", [("2x2", "alpha", 0, None), ("pocket", "alpha", 0, None),
+                                                    ("2x2", "beta", 1, None), ("2x3", "beta", 0, "no-widening")])
+def test_union_age_cap_is_a_quotient(name, shield, late, mutant):
+    """The age cap at the saturation of Ball(cell) u Ball(next) (reduce) merges only states the
+    coarser cap max(sat(cell), sat(next)) keeps apart: the reduced state set is exactly the
+    image of the unreduced one, every merged pair has the same successors (mapped) and the
+    same violations, and the verdicts agree."""
+    sc = suite_scenario(name, 2)
+    mk = lambda u: Model(sc, CheckOptions(shield=shield, completeness="reach", max_late=late, mutant=mutant,
+                                          reduce=u))
+    fine, coarse = mk(False), mk(True)
+    from contextlib import ExitStack
+
+    from fleet.assurance.check import mutant_patches
+    with ExitStack() as stack:
+        for p in mutant_patches(mutant):
+            stack.enter_context(p)
+        limit = 6000
+        kf = _keys(fine, limit)
+        kc = _keys(coarse, limit)
+        image = {coarse.canon(fine.decanon(k)) for k in kf}
+        if len(kf) < limit:  # complete: the reduced set is exactly the image
+            assert image == set(kc)
+        assert len(image) <= len(kf)
+        for k in kf[:400]:
+            img = coarse.canon(fine.decanon(k))
+            succ_f = {}
+            for base, plist, _m, viols, _g, _meta in fine.groups(k):
+                for p in plist:
+                    succ_f.setdefault(coarse.canon(fine.decanon(base | p)), set()).add(bool(viols))
+            succ_c = {}
+            for base, plist, _m, viols, _g, _meta in coarse.groups(img):
+                for p in plist:
+                    succ_c.setdefault(base | p, set()).add(bool(viols))
+            assert succ_f == succ_c
+    rf = check(sc, CheckOptions(shield=shield, completeness="reach", max_late=late, mutant=mutant, reduce=False,
+                                max_states=limit, liveness=False))
+    rc = check(sc, CheckOptions(shield=shield, completeness="reach", max_late=late, mutant=mutant,
+                                max_states=limit, liveness=False))
+    assert (rf.violation is None) == (rc.violation is None)
+    if mutant is None and rf.complete:
+        assert rc.complete and rc.states < rf.states and rc.depth <= rf.depth
+
+
+def test_reach_counts_with_and_without_the_reductions():
+    """2x2 alpha reach: the unreduced search explores the graph measured before the reductions
+    (2226 states, 11603 transitions, depth 8); the reductions merge it to 951 states."""
+    sc = suite_scenario("2x2", 2)
+    full = check(sc, CheckOptions(shield="alpha", completeness="reach", reduce=False))
+    red = check(sc, CheckOptions(shield="alpha", completeness="reach"))
+    assert (full.states, full.transitions, full.depth) == (2226, 11603, 8)
+    assert (red.states, red.transitions, red.depth) == (951, 4832, 8)
+    assert full.violation is None and red.violation is None and full.complete and red.complete
+    assert full.stuck_states == red.stuck_states == 0
+
+
+def test_cli_no_reduce(capsys):
+    assert cli.main(["check", "--scenario", "2x3", "--shield", "alpha", "--completeness", "reach",
+                     "--no-reduce", "--json"]) == 0
+    lines = [json.loads(x) for x in capsys.readouterr().out.splitlines() if x.startswith("{")]
+    assert lines[0]["states"] == 213
