@@ -54,7 +54,7 @@ import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
-from fleet.safety.ledger import Known, Ledger
+from fleet.safety.ledger import Ledger
 from recordings.model import Recording
 from robot_agent.grid import Cell
 from robot_agent.packet import Packet
@@ -177,10 +177,7 @@ class Knowledge:
     def ticks(self, first: int, last: int) -> Iterator[int]:
         """Advance the ledger through ticks ``first..last``; yields each tick once it is begun."""
         for k in range(first, last + 1):
-            halted, rejoined = self.rec.news(k)
-            for j, _kr, _cell in rejoined:   # docs/semantics.md 3b: a new controller, an empty memory
-                self.ledger.mem[j] = {o: Known(-1, self.starts[o], self.starts[o], frozenset(), False)
-                                     for o in self.ledger.roster if o != j}
+            halted, rejoined = self.rec.news(k)  # the ledger gives a rejoined robot an empty memory
             self.halted = halted
             self.ledger.begin(k, self.arrivals.get(k, {}), halted, rejoined)
             yield k

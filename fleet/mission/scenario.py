@@ -293,7 +293,7 @@ def from_mapf(map_path: str, scen_path: str | None, robots: int, seed: int = 0, 
 def random_robots(grid: GridMap, robots: int, seed: int) -> tuple[RobotSpec, ...]:
     """Distinct random starts and targets in the largest connected region (seeded)."""
     import random
-    comp = _largest_component(grid)
+    comp = largest_component(grid)
     if len(comp) < robots:
         raise UserError("--robots", f"the map has only {len(comp)} connected free cells, {robots} requested")
     rng = random.Random(f"starts:{seed}")
@@ -303,7 +303,8 @@ def random_robots(grid: GridMap, robots: int, seed: int) -> tuple[RobotSpec, ...
     return tuple(RobotSpec(i + 1, s, rng.randrange(4), t) for i, (s, t) in enumerate(zip(starts, targets)))
 
 
-def _largest_component(grid: GridMap) -> set[Cell]:
+def largest_component(grid: GridMap) -> set[Cell]:
+    """The largest 4-connected set of free cells (the first found on a tie)."""
     seen: set[Cell] = set()
     best: set[Cell] = set()
     for c in grid.free_cells():

@@ -151,9 +151,6 @@ class Ledger:
                 return f"blocked by MR{j}"
         return ""
 
-    def known_cells(self, i: int) -> set[Cell]:
-        """The last known cell of every other robot, as i held them at this tick."""
-        return {kn.cell for kn in self.mem[i].values()}
 
 
 __all__ = ["Ledger", "Known", "Distances"]

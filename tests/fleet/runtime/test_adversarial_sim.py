@@ -33,6 +33,7 @@ from hypothesis import strategies as st
 import fleet.runtime.sim
 from fleet.mission.configs import robot_configs
 from fleet.mission.scenario import RobotSpec, Scenario, validate
+from fleet.mission.scenario import largest_component as scenario_largest_component
 from fleet.runtime.sim import FleetSim
 from netem.loss import LinkSpec, LossNetwork
 from robot_agent.abstraction import Input, intended
@@ -46,21 +47,7 @@ from robot_agent.step import RobotState, step
 # ---------------------------------------------------------------------------------------------
 
 def largest_component(grid: GridMap) -> list:
-    best: set = set()
-    seen: set = set()
-    for c in grid.free_cells():
-        if c in seen:
-            continue
-        comp, stack = {c}, [c]
-        while stack:
-            x, y = stack.pop()
-            for n in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)):
-                if grid.is_free(n) and n not in comp:
-                    comp.add(n)
-                    stack.append(n)
-        seen |= comp
-        best = max(best, comp, key=len)
-    return sorted(best)
+    return sorted(scenario_largest_component(grid))
 
 
 def make_scenario(seed: int, w: int, h: int, obstacle_ratio: float, density: float,

@@ -6,22 +6,18 @@ random small ones.  The clock is fake: nothing here waits on the wall clock.
 """
 from __future__ import annotations
 
-import random
-
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
-from strategies import grids
+from strategies import fleets
 
 from fleet.mission.results import default_max_ticks
-from fleet.mission.scenario import RobotSpec, Scenario, from_mapf, load_scenario, validate
+from fleet.mission.scenario import Scenario, from_mapf, load_scenario
 from fleet.mission.spec import RunSpec
 from fleet.runtime.inmemory import InMemoryFleet, key_matches
 from fleet.runtime.sim import FleetSim
 from fleet.wire import keys, protocol
 from netem.loss import LinkSpec, LossNetwork
-from robot_agent.controller import DijkstraController
-from robot_agent.grid import GridMap
 
 SHIELDS = ["alpha", "beta"]
 RULES = ["reach", "strict"]
@@ -67,23 +63,6 @@ def test_the_cores_in_memory_give_the_run_of_fleet_sim(scenario: str, shield: st
     assert_agree(s, sim)
     assert s["world"] == "kinematic" and not s["realtime"]
     assert s["end"] in ("arrived", "max-ticks", "deadlock")
-
-
-@st.composite
-def fleets(draw) -> Scenario:
-    """Random small scenarios (tests/fleet/runtime/test_sim.py's strategy)."""
-    grid: GridMap = draw(grids(min_side=3, max_side=7, max_obstacle_ratio=0.3))
-    free = grid.free_cells()
-    assume(len(free) >= 3)
-    n = draw(st.integers(1, min(6, len(free) - 1)))
-    rng = random.Random(draw(st.integers(0, 2**32)))
-    starts, targets = rng.sample(free, n), rng.sample(free, n)
-    specs = tuple(RobotSpec(i + 1, s, rng.randrange(4), t) for i, (s, t) in enumerate(zip(starts, targets)))
-    for r in specs:
-        assume(DijkstraController(grid, r.target).distance((r.start, r.heading)) >= 0)
-    sc = Scenario("prop", grid, specs)
-    validate(sc)
-    return sc
 
 
 @pytest.mark.parametrize("completeness", RULES)

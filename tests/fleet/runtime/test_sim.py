@@ -1,18 +1,14 @@
 """The in-process simulation: safety invariants (property), reproduction of Section V, determinism."""
 from __future__ import annotations
 
-import random
-
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
-from strategies import grids
+from strategies import fleets
 
-from fleet.mission.scenario import RobotSpec, Scenario, load_scenario, validate
+from fleet.mission.scenario import Scenario, load_scenario
 from fleet.runtime.sim import FleetSim
 from netem.loss import LinkSpec, LossNetwork
-from robot_agent.controller import DijkstraController
-from robot_agent.grid import GridMap
 
 RULES = ["reach", "strict"]
 
@@ -21,22 +17,6 @@ def run(sc: Scenario, shield: str, drop: float, seed: int, max_ticks: int = 1000
         completeness: str = "reach"):
     return FleetSim(sc, shield, LossNetwork(seed, LinkSpec(drop=drop)), seed, sink=sink,
                     completeness=completeness).run(max_ticks)
-
-
-@st.composite
-def fleets(draw) -> Scenario:
-    grid: GridMap = draw(grids(min_side=3, max_side=7, max_obstacle_ratio=0.3))
-    free = grid.free_cells()
-    assume(len(free) >= 3)
-    n = draw(st.integers(1, min(6, len(free) - 1)))
-    rng = random.Random(draw(st.integers(0, 2**32)))
-    starts, targets = rng.sample(free, n), rng.sample(free, n)
-    specs = tuple(RobotSpec(i + 1, s, rng.randrange(4), t) for i, (s, t) in enumerate(zip(starts, targets)))
-    for r in specs:
-        assume(DijkstraController(grid, r.target).distance((r.start, r.heading)) >= 0)
-    sc = Scenario("prop", grid, specs)
-    validate(sc)
-    return sc
 
 
 @pytest.mark.parametrize("completeness", RULES)
@@ -195,8 +175,12 @@ def test_loss_bursts_delay_reordering_duplicates_halts_and_rejoins_keep_the_inva
     sim = FleetSim(sc, shield, net, seed, completeness=completeness, halts=halts, rejoins=rejoins)
     res = sim.run(120)
     assert res.violations == []
-    if completeness == "reach" and net.default.jitter_s + net.default.delay_s > 1.0 and res.packets_sent:
-        assert res.packets_late >= 0 and sim.net.keep_late
+    assert sim.net.keep_late is (completeness == "reach")
+    if net.default.delay_s > 1.0:  # every packet that is not lost misses its tick
+        if completeness == "reach":  # ... and still arrives: only the lost ones count as dropped
+            assert res.packets_late + res.packets_dropped == res.packets_sent
+        else:  # ... and is lost to strict
+            assert res.packets_dropped == res.packets_sent
 
 
 def test_delay_and_jitter_make_packets_late_in_fleet_sim_as_in_fleet_run() -> None:
