@@ -22,7 +22,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 from fleet.wire import keys, protocol
-from fleet.wire.sansio import INFO, WARNING, LogLine, Out, Received, Shutdown, Wake
+from fleet.wire.auth import NO_AUTH, Guard, Keyring, owners, robot_name
+from fleet.wire.sansio import INFO, WARNING, LogLine, Out, Received, Rejections, Shutdown, Wake
 from netem.loss import LossNetwork, Row, fan_out, merge_arrivals
 from netem.settings import NetemSettings, SettingsError
 from robot_agent.packet import PacketError, decode_packet
@@ -36,6 +37,8 @@ class Source(enum.Enum):
     NETEM_SET = "set"
     CONTROL = "control"
     TICK = "tick"
+    MISSED = "missed"
+    TICK_PERIOD = "tick period"  # the world's TickPeriod: the late-packet deadline from a tick on
 
 
 class RelayPhase(enum.Enum):
@@ -82,9 +85,14 @@ def state_reply(net: LossNetwork, tick: int) -> bytes:
 class RelayNode:
     """The relay's decisions: each packet's fate per directed link, and when to deliver it."""
 
-    def __init__(self, roster: Iterable[int], net: LossNetwork, realtime: bool) -> None:
+    def __init__(self, roster: Iterable[int], net: LossNetwork, realtime: bool,
+                 keyring: Keyring = NO_AUTH, seq0: int = 0) -> None:
         self.net, self.realtime = net, realtime
         self.roster = tuple(roster)
+        # sealed messages out, every message checked in (fleet.wire.auth); a robot's sealed packet
+        # is forwarded as it came, so the robots check it end to end
+        self.guard = Guard(keyring, seq0, keys.RELAY_REJECTED)
+        self._sealed = b""  # the received message as it came (what a packet is forwarded as)
         self.settings = NetemSettings(net, self.roster)
         self.phase = RelayPhase.BEFORE_FIRST_TICK
         self.got: dict[int, dict[int, bytes | None]] = {}  # lock-step: tick -> sender -> packet
@@ -97,19 +105,27 @@ class RelayNode:
         self.forwarded = self.dropped = 0
         self.k_delivered = {j: keys.robot_key(keys.DELIVERED, j) for j in self.roster}
         self._log: list[LogLine] = []
+        self.bad = Rejections("relay", self._say)  # messages dropped or malformed, per reason
+        self.halted_at: dict[int, frozenset[int]] = {}   # tick -> robots its Tick lists halted
+        self.excused: dict[int, dict[int, str]] = {}     # lock-step: tick -> robot -> row reason
+        self.synced = False                               # a Tick came (a restart starts there)
+        self.period: protocol.TickPeriod | None = None    # the world's newest, until its tick begins
 
     # -- what the driver wires up -----------------------------------------------------------
     def subscriptions(self) -> dict[str, Source]:
         """The keys to subscribe to, each with the source its messages are tagged with."""
         subs = {keys.PACKET: Source.PACKET, keys.WITHHELD: Source.WITHHELD,
-                keys.NETEM_SET: Source.NETEM_SET, keys.CONTROL: Source.CONTROL}
-        if self.realtime:
-            subs[keys.TICK] = Source.TICK
+                keys.NETEM_SET: Source.NETEM_SET, keys.CONTROL: Source.CONTROL,
+                keys.TICK: Source.TICK,  # halted robots (3b); lock-step: a restart's resync
+                keys.TICK_PERIOD: Source.TICK_PERIOD}
+        if not self.realtime:
+            subs[keys.MISSED] = Source.MISSED
         return subs
 
     def publications(self) -> list[str]:
         """The keys this node may put on (declared up front by the driver)."""
-        return [*self.k_delivered.values(), keys.DELIVERY, keys.NETEM_STATE]
+        extra = [keys.RELAY_REJECTED] if self.guard.enabled else []
+        return [*self.k_delivered.values(), keys.DELIVERY, keys.NETEM_STATE, *extra]
 
     def take_log(self) -> list[LogLine]:
         """The log lines decided since the last call (the driver writes them)."""
@@ -121,24 +137,68 @@ class RelayNode:
         return self.timers[0][0] if self.timers else None
 
     def answer_set(self, data: bytes) -> Reply:
-        """A ``netem/set`` query (any thread: the settings lock, the tick is only read)."""
-        return set_reply(self.settings, self.tick, data)
+        """A ``netem/set`` query (any thread: the settings lock, the tick is only read; the
+        driver serialises it with :meth:`handle`, which shares the guard).  Only an authentic
+        ``NetemSet`` of the supervisor or the CLI is staged; the reply is sealed."""
+        g = self.guard
+        opened = g.open(keys.NETEM_SET, data)
+        if opened is None:
+            return Reply(False, b"netem/set: not authenticated for this run (rejected and counted)")
+        r = set_reply(self.settings, self.tick, opened)
+        return Reply(r.ok, g.seal([Out(keys.NETEM_STATE, r.payload)], self.tick)[0].payload, r.log) if r.ok else r
 
     def answer_state(self) -> bytes:
-        """A ``netem/state`` query."""
-        return state_reply(self.net, self.tick)
+        """A ``netem/state`` query (sealed)."""
+        return self.guard.seal([Out(keys.NETEM_STATE, state_reply(self.net, self.tick))], self.tick)[0].payload
 
     # -- events -------------------------------------------------------------------------------
     def handle(self, event: Received | Wake | Shutdown, now: float) -> list[Out]:
-        """Take one event at monotonic time ``now``; return the messages to put, in order."""
+        """Take one event at monotonic time ``now``; return the messages to put, in order.
+
+        A received message first passes the guard (authentic, from its key's owner, fresh, and a
+        packet naming the robot of its key), so a forged copy never takes an authentic one's slot;
+        a dropped one is only counted.  What goes out is sealed, with the tally when it changed.
+        """
+        g = self.guard
+        if isinstance(event, Received):
+            self._sealed = event.payload
+            if g.enabled:
+                event = self._open(event)
+                if event is None:
+                    return g.seal(g.report(self.tick), self.tick)
+        out = self._handle(event, now)
+        if not g.enabled:
+            return out
+        last = isinstance(event, Shutdown)  # the whole tally as it stops: nothing counted goes unreported
+        return g.seal(out + (g.final_report(self.tick) if last else g.report(self.tick)), self.tick)
+
+    def _open(self, ev: Received) -> Received | None:
+        """The event with its authenticated payload, or None (counted by the gate)."""
+        key = ev.key or next(k for k, src in self.subscriptions().items() if src is ev.source)
+        payload = self.guard.open(key, ev.payload)
+        if payload is None:
+            return None
+        if ev.source is Source.PACKET:
+            try:
+                named = decode_packet(payload).sender
+            except PacketError:
+                named = None  # authentic but malformed: handled as before
+            if named is not None and robot_name(named) not in owners(key):
+                self.guard.gate.count("wrong-sender")
+                return None
+        return Received(ev.source, payload, key)
+
+    def _handle(self, event: Received | Wake | Shutdown, now: float) -> list[Out]:
         if isinstance(event, Shutdown):
             self.phase = RelayPhase.STOPPED
+            self.bad.flush(now, force=True)
             self._say(INFO, f"relay: stopped at tick {self.tick} ({self.forwarded} copies forwarded, "
                             f"{self.dropped} packets dropped)")
             return []
         if self.phase is RelayPhase.STOPPED:
             return []
         out = self._on(event, now) if isinstance(event, Received) else []
+        self.bad.flush(now)
         return out + self._fire_timers(now)
 
     def _say(self, level: int, text: str) -> None:
@@ -148,50 +208,66 @@ class RelayNode:
         if ev.source is Source.NETEM_SET:
             try:
                 staged = stage(self.settings, ev.payload)
-                self._say(WARNING, f"netem change staged (applies at the next tick boundary): {staged}")
+                line = self.bad.limiter.line("netem change staged", WARNING, "netem change staged (applies "
+                                             f"at the next tick boundary): {staged}", now)
+                self._log += [line] if line else []
             except (SettingsError, protocol.MessageError) as exc:
-                self._say(WARNING, f"relay: rejected netem change: {exc}")
+                self.bad.reject("netem change", f"rejected netem change: {exc}", now)
             return []
-        if ev.source in (Source.CONTROL, Source.TICK):
-            return self._on_clock(ev)
-        sender = self._sender(ev)
+        if ev.source in (Source.CONTROL, Source.TICK, Source.MISSED, Source.TICK_PERIOD):
+            return self._on_clock(ev, now)
+        sender = self._sender(ev, now)
         if sender is None:
             return []
-        tick = self._tick_of(ev, sender)
-        payload = ev.payload if ev.source is Source.PACKET else None
+        tick = self._tick_of(ev, sender, now)
+        payload = self._sealed if ev.source is Source.PACKET else None  # forwarded as it came
         if self.realtime:
             self._realtime_packet(sender, tick, payload, now)
             return []
-        return self._lockstep_packet(sender, tick, payload)
+        return self._lockstep_packet(sender, tick, payload, now)
 
-    def _on_clock(self, ev: Received) -> list[Out]:
+    def _on_clock(self, ev: Received, now: float) -> list[Out]:
         """A stop message, or (realtime) the world's next tick."""
         try:
             msg = protocol.decode(ev.payload)
         except protocol.MessageError as exc:
-            self._say(WARNING, f"relay: undecodable {ev.source.value}: {exc}")
+            self.bad.reject(f"undecodable {ev.source.value}", f"undecodable {ev.source.value}: {exc}", now)
             return []
         if isinstance(msg, protocol.Control) and msg.command == "stop":
             self.phase = RelayPhase.STOPPED
-        elif isinstance(msg, protocol.Tick) and self.realtime:
-            return self._realtime_boundary(msg.tick)
+        elif isinstance(msg, protocol.Tick) and ev.source is Source.TICK:
+            self.halted_at[msg.tick] = frozenset(int(r) for r, _ in msg.halted)
+            if self.realtime:
+                return self._realtime_boundary(msg.tick)
+            return self._lockstep_tick(msg.tick)
+        elif isinstance(msg, protocol.TickPeriod) and ev.source is Source.TICK_PERIOD:
+            self.period = msg
+            self._install_period(self.tick)  # its tick may have begun already (another key)
+        elif isinstance(msg, protocol.Missed) and ev.source is Source.MISSED and not self.realtime:
+            if msg.tick >= self.tick:
+                self.excused.setdefault(msg.tick, {}).update({int(r): msg.reason for r in msg.robots})
+            return self._deliver_ready()
+        elif not isinstance(msg, (protocol.Control, protocol.Tick, protocol.TickPeriod)):
+            self.bad.reject(f"unexpected on {ev.source.value}",
+                            f"unexpected {type(msg).__name__} on {ev.source.value}: dropped", now)
         return []
 
-    def _sender(self, ev: Received) -> int | None:
+    def _sender(self, ev: Received, now: float) -> int | None:
         """The robot of ``robot/I/packet`` or ``robot/I/withheld``, when it is one of the fleet."""
         parts = ev.key.split("/")
         who = parts[1] if len(parts) >= 3 else ev.key
         try:
             sender = int(who)
         except ValueError:
-            self._say(WARNING, f"relay: {ev.source.value} from a non-numeric robot key {who!r}")
+            self.bad.reject("non-numeric robot key", f"{ev.source.value} from a non-numeric robot key "
+                                                     f"{who[:40]!r}", now)
             return None
         if sender not in self.expect:
-            self._say(WARNING, f"relay: {ev.source.value} from unknown robot {sender} dropped")
+            self.bad.reject("unknown robot", f"{ev.source.value} from unknown robot {sender} dropped", now)
             return None
         return sender
 
-    def _tick_of(self, ev: Received, sender: int) -> int:
+    def _tick_of(self, ev: Received, sender: int, now: float) -> int:
         """The tick a packet/withheld notice belongs to (a malformed packet: its sender's next)."""
         try:
             if ev.source is Source.PACKET:
@@ -203,8 +279,8 @@ class RelayNode:
                 tick = msg.tick
         except (PacketError, protocol.MessageError) as exc:
             tick = self.expect[sender]
-            self._say(WARNING, f"relay: malformed {ev.source.value} from robot {sender} "
-                               f"(forwarded as tick {tick}): {exc}")
+            self.bad.reject(f"malformed {ev.source.value}", f"malformed {ev.source.value} from robot "
+                                                            f"{sender} (forwarded as tick {tick}): {exc}", now)
         self.expect[sender] = max(self.expect[sender], tick + 1)
         return tick
 
@@ -212,36 +288,78 @@ class RelayNode:
         """A tick boundary: install staged settings; publish them when changed (and at first)."""
         first = self.phase is RelayPhase.BEFORE_FIRST_TICK
         self.phase = RelayPhase.FORWARDING if self.realtime else RelayPhase.COLLECTING
+        self._install_period(tick)
         if not (self.settings.install(self.net) or first):
             return []
         self._say(INFO, f"relay: tick {tick}: loss settings {self.net.describe()}")
         return [Out(keys.NETEM_STATE, protocol.encode(protocol.NetemState(tick, self.net.describe())))]
 
+    def _install_period(self, tick: int) -> None:
+        """The world's tick period, once its tick has begun: a copy delayed longer is late."""
+        p = self.period
+        if p is None or p.tick > tick or self.phase is RelayPhase.BEFORE_FIRST_TICK:
+            return
+        self.period = None
+        if self.net.deadline_s is not None and self.net.deadline_s != p.tick_s:
+            self.net.deadline_s = p.tick_s
+            self._say(INFO, f"relay: tick {tick}: late-packet deadline {p.tick_s:g} s")
+
     # -- lock-step ---------------------------------------------------------------------------
-    def _lockstep_packet(self, sender: int, tick: int, payload: bytes | None) -> list[Out]:
+    def _lockstep_packet(self, sender: int, tick: int, payload: bytes | None, now: float) -> list[Out]:
         """Keep one packet (None: withheld) per sender and tick; deliver every complete tick."""
         if tick < self.tick:
-            self._say(WARNING, f"relay: robot {sender} sent a packet for past tick {tick} "
-                               f"(now {self.tick}): dropped")
+            self.bad.reject("past tick", f"robot {sender} sent a packet for past tick {tick} "
+                                         f"(now {self.tick}): dropped", now)
             return []
         got = self.got.setdefault(tick, {})
         if sender in got:
-            self._say(WARNING, f"relay: robot {sender} sent tick {tick} twice: second copy dropped")
+            self.bad.reject("duplicate", f"robot {sender} sent tick {tick} twice: second copy dropped", now)
             return []
         got[sender] = payload
+        return self._deliver_ready()
+
+    def _lockstep_tick(self, t: int) -> list[Out]:
+        """The world's Tick(t): a relay that starts late (restarted) starts at tick t; tick t
+        may now be complete without the robots it lists as halted."""
+        if not self.synced:
+            self.synced = True
+            if t > self.tick:  # a restart: earlier ticks went to its predecessor
+                self.tick = t
+                for d in (self.got, self.excused, self.late):
+                    for old in [x for x in d if x < t or (d is self.late and x <= t)]:
+                        del d[old]
+        return self._deliver_ready()
+
+    def _complete(self, t: int) -> bool:
+        """Whether every robot of tick t reported, is excused (``Missed``) or halted in Tick(t)."""
+        got, excused, halted = self.got.get(t, {}), self.excused.get(t, {}), self.halted_at.get(t, ())
+        return all(i in got or i in excused or i in halted for i in self.roster)
+
+    def _deliver_ready(self) -> list[Out]:
+        """Deliver every complete tick, in order."""
         out: list[Out] = []
-        while len(self.got.get(self.tick, ())) == len(self.roster):
-            out += self._deliver_tick(self.tick, self.got.pop(self.tick))
+        while self._complete(self.tick):
+            out += self._deliver_tick(self.tick, self.got.pop(self.tick, {}))
+            self.excused.pop(self.tick, None)
+            self.halted_at = {t: h for t, h in self.halted_at.items() if t > self.tick}
             self.tick += 1
         return out
 
     def _deliver_tick(self, k: int, got: dict[int, bytes | None]) -> list[Out]:
         """Tick k's fates (:func:`netem.loss.fan_out`, as in ``fleet sim``): one final Inbox per
-        receiver with every copy due at k + 1 (earlier ticks' late copies first), then Delivery(k)."""
+        receiver with every copy due at k + 1 (earlier ticks' late copies first), then Delivery(k).
+        A robot halted in Tick(k) sends nothing (``halted``); one the world excused and that sent
+        nothing gets the reason the world gave (``withheld``, or ``lost`` after a restart)."""
         out = self._boundary(k)
-        rows, arrivals = fan_out(self.net, self.roster, k, got)
+        halted, excused = self.halted_at.get(k, frozenset()), self.excused.get(k, {})
+        sent = {i: p for i, p in got.items() if i not in halted}
+
+        def unsent(i: int) -> str:
+            return "halted" if i in halted else "withheld" if i in got else excused.get(i, "withheld")
+
+        rows, arrivals = fan_out(self.net, self.roster, k, sent, unsent)
         merge_arrivals(self.late, arrivals)
-        self.dropped += sum(1 for r in rows if r[2] == 0 and r[3] != "withheld")
+        self.dropped += sum(1 for r in rows if r[2] == 0 and r[3] not in ("withheld", "halted"))
         due = self.late.pop(k + 1, {})
         for j in self.roster:
             pk = due.get(j, [])
@@ -256,10 +374,10 @@ class RelayNode:
         out: list[Out] = []
         for t in sorted(t for t in self.rows if t < tick):
             rows = self.rows.pop(t)
-            seen = {r[0] for r in rows}
-            rows += [(i, j, 0, "missing", 0) for i in self.roster if i not in seen
-                     for j in self.roster if j != i]
-            self.dropped += sum(1 for r in rows if r[2] == 0 and r[3] != "withheld")
+            seen, halted = {r[0] for r in rows}, self.halted_at.pop(t, frozenset())
+            rows += [(i, j, 0, "halted" if i in halted else "missing", 0) for i in self.roster
+                     if i not in seen for j in self.roster if j != i]
+            self.dropped += sum(1 for r in rows if r[2] == 0 and r[3] not in ("withheld", "halted"))
             out.append(Out(keys.DELIVERY, protocol.encode(protocol.Delivery(t, tuple(rows)))))
         self.tick = max(self.tick, tick)
         self.rows.setdefault(tick, [])
@@ -268,8 +386,8 @@ class RelayNode:
     def _realtime_packet(self, sender: int, tick: int, payload: bytes | None, now: float) -> None:
         """Decide every link's fate now; a surviving copy is due ``delay_s`` from ``now``."""
         if tick < self.tick:
-            self._say(INFO, f"relay: robot {sender}'s packet of tick {tick} came after the deadline "
-                            f"(tick {self.tick}): lost")
+            self.bad.reject("after the deadline", f"robot {sender}'s packet of tick {tick} came after "
+                                                  f"the deadline (tick {self.tick}): lost", now, INFO)
             return
         rows = self.rows.setdefault(tick, [])
         for j in self.roster:

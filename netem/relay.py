@@ -35,6 +35,8 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
+import secrets
+import threading
 import sys
 import time
 from collections.abc import Iterable
@@ -42,6 +44,7 @@ from collections.abc import Iterable
 from fleet.wire import keys
 from fleet.wire.bus import (Bus, StopFlag, add_connection_args, die_with_parent, open_bus,
                              run_component, setup_logging)
+from fleet.wire.auth import NO_AUTH, Keyring
 from fleet.wire.errors import UserError
 from fleet.mission.options import add_scenario_args, network_from_args, scenario_from_args
 from netem.loss import LossNetwork
@@ -62,9 +65,11 @@ class Relay:
     """
 
     def __init__(self, bus: Bus, roster: Iterable[int], net: LossNetwork, realtime: bool,
-                 stop: StopFlag) -> None:
+                 stop: StopFlag, keyring: Keyring = NO_AUTH) -> None:
         self.bus, self.stop = bus, stop
-        self.node = RelayNode(roster, net, realtime)
+        # a fresh random seq start: a restarted relay never reuses an earlier (tick, seq)
+        self.node = RelayNode(roster, net, realtime, keyring, secrets.randbits(40))
+        self.lock = threading.Lock()  # the queryables (Zenoh threads) and the loop share the guard
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         for key in self.node.publications():
             bus.publisher(key)
@@ -76,7 +81,8 @@ class Relay:
 
     def _on_set_query(self, query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
-        reply = self.node.answer_set(payload)
+        with self.lock:
+            reply = self.node.answer_set(payload)
         if reply.log is not None:
             _write([reply.log])
         if reply.ok:
@@ -85,7 +91,9 @@ class Relay:
             query.reply_err(reply.payload)
 
     def _on_state_query(self, query) -> None:
-        query.reply(query.key_expr, self.node.answer_state())
+        with self.lock:
+            answer = self.node.answer_state()
+        query.reply(query.key_expr, answer)
 
     def run(self) -> int:
         """Feed events to the node until a stop message or a signal, waking it when copies are due."""
@@ -98,8 +106,12 @@ class Relay:
                 event = self.q.get(timeout=timeout)
             except queue.Empty:
                 event = WAKE
-            self._emit(self.node.handle(event, time.monotonic()))
-        self._emit(self.node.handle(Shutdown(), time.monotonic()))
+            with self.lock:
+                out = self.node.handle(event, time.monotonic())
+            self._emit(out)
+        with self.lock:
+            out = self.node.handle(Shutdown(), time.monotonic())
+        self._emit(out)
         return 0
 
     def _emit(self, out: list[Out]) -> None:
@@ -132,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
     stop = StopFlag().install()
     bus = open_bus(args, "relay")
     try:
-        return Relay(bus, sc.roster, net, args.realtime, stop).run()
+        return Relay(bus, sc.roster, net, args.realtime, stop, getattr(args, "keyring", NO_AUTH)).run()
     finally:
         bus.close()
 

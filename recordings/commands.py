@@ -31,6 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--size", help="image size WIDTHxHEIGHT in pixels (default 800x800 plot, 480x480 gif)")
     p.add_argument("--fps", type=int, default=5, help="animation frames (ticks) per second")
     p.add_argument("--publish", action="store_true", help="republish the recorded messages on Zenoh")
+    p.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", default=None, metavar="HOST:PORT",
+                   help="serve the run to Foxglove with a seekable timeline (default 127.0.0.1:8765)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="router endpoint")
     p.add_argument("--mode", choices=("client", "peer"), default="client")
     p.add_argument("--zenoh-config", metavar="FILE.json5")
@@ -125,11 +127,33 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.publish:
         _publish(args, rec)
         did = True
+    if args.foxglove:
+        _serve_foxglove(args.foxglove, rec)
+        did = True
     if not did:
         from recordings.replay import timeline
         for line in timeline(rec):
             print(line)
     return 0
+
+
+def _serve_foxglove(address: str, rec) -> None:
+    """``--foxglove``: serve ``rec`` until Ctrl-C or SIGTERM (they only set the stop flag)."""
+    import signal
+    import threading
+    from recordings.live.ws import parse_address
+    host, port = parse_address(address)
+    try:
+        from recordings.live.playback import serve
+    except ImportError:
+        raise UserError("--foxglove", "needs the foxglove-sdk package (pip install foxglove-sdk)") from None
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        serve(rec, host, port, stop)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 def _publish(args: argparse.Namespace, rec) -> None:

@@ -11,15 +11,17 @@ with Foxglove's well-known schemas (schema encoding ``jsonschema``, message enco
 - ``foxglove/tf`` (``foxglove.FrameTransforms``, per ``world/poses``): ``world -> robot_i``;
 - ``foxglove/shield`` (``foxglove.SceneUpdate``, per ``robot/*/decision``): the robot's blocked
   cells as translucent tiles, its avoidance trajectory as a line strip, and a label when the
-  shield overrode it.
+  shield overrode it;
+- ``foxglove/scene`` (``foxglove.SceneUpdate``, once per tick): the live view's whole scene of the
+  tick (:mod:`recordings.live.recorded`), so the shipped layout shows a recording as it shows a
+  running fleet.
 
-The schemas below are written out here with the field names of Foxglove's published JSON schemas
-(``foxglove-sdk/schemas/jsonschema``), restricted to the fields this module fills.  They are the
-project's copy, not fetched from the ``foxglove-sdk`` Python package at run time: that package ships
-no JSON schemas for the well-known types (``foxglove.messages.SceneUpdate.get_schema()`` is the
-protobuf ``FileDescriptorSet``), it is a large native wheel, and the recorded schema bytes would then
-depend on which SDK is installed.  ``tests/recordings/test_foxglove.py`` (test extra
-``foxglove-sdk``) checks these schemas and every recorded message against the SDK's definitions.
+The schemas are the ``foxglove-sdk`` package's own: :mod:`recordings.live.schemas` generates each
+JSON schema from the SDK's message descriptor, so a recording opens in Foxglove with nothing to
+configure and no hand-written schema can drift from Foxglove's.  ``tests/recordings/test_foxglove.py``
+checks every recorded message through the SDK's constructors.  The live view
+(:mod:`recordings.live`) builds its per-tick scene from the same builders.
+
 Everything is a pure function of the raw messages and the run metadata, so same-seed simulations
 give byte-identical derived channels.
 """
@@ -41,81 +43,21 @@ TOPIC_MAP = "foxglove/map"
 TOPIC_ROBOTS = "foxglove/robots"
 TOPIC_TF = "foxglove/tf"
 TOPIC_SHIELD = "foxglove/shield"
+TOPIC_SCENE = "foxglove/scene"  # the live view's per-tick scene (recordings.live.recorded writes it)
 SCENE_UPDATE = "foxglove.SceneUpdate"
 FRAME_TRANSFORMS = "foxglove.FrameTransforms"
 TOPIC_SCHEMAS = {TOPIC_MAP: SCENE_UPDATE, TOPIC_ROBOTS: SCENE_UPDATE, TOPIC_SHIELD: SCENE_UPDATE,
-                 TOPIC_TF: FRAME_TRANSFORMS}
+                 TOPIC_TF: FRAME_TRANSFORMS, TOPIC_SCENE: SCENE_UPDATE}
 ROBOT_HEIGHT = 0.1
 OBSTACLE_HEIGHT = 0.12
 
 
-# --- JSON schemas ---------------------------------------------------------------------------
-
-def _obj(title: str, props: dict[str, Any]) -> dict[str, Any]:
-    return {"title": title, "type": "object", "properties": props, "required": list(props)}
-
-
-def _arr(items: dict[str, Any]) -> dict[str, Any]:
-    return {"type": "array", "items": items}
-
-
-_NUM, _STR, _BOOL = {"type": "number"}, {"type": "string"}, {"type": "boolean"}
-_TIME = {"type": "object", "title": "time",
-         "properties": {"sec": {"type": "integer", "minimum": 0},
-                        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
-_DURATION = {"type": "object", "title": "duration",
-             "properties": {"sec": {"type": "integer"},
-                            "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
-_VEC3 = _obj("foxglove.Vector3", {"x": _NUM, "y": _NUM, "z": _NUM})
-_POINT3 = _obj("foxglove.Point3", {"x": _NUM, "y": _NUM, "z": _NUM})
-_QUAT = _obj("foxglove.Quaternion", {"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM})
-_POSE = _obj("foxglove.Pose", {"position": _VEC3, "orientation": _QUAT})
-_COLOR = _obj("foxglove.Color", {"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM})
-_CUBE = _obj("foxglove.CubePrimitive", {"pose": _POSE, "size": _VEC3, "color": _COLOR})
-_CYLINDER = _obj("foxglove.CylinderPrimitive", {"pose": _POSE, "size": _VEC3, "bottom_scale": _NUM,
-                                                "top_scale": _NUM, "color": _COLOR})
-_ARROW = _obj("foxglove.ArrowPrimitive", {"pose": _POSE, "shaft_length": _NUM, "shaft_diameter": _NUM,
-                                          "head_length": _NUM, "head_diameter": _NUM, "color": _COLOR})
-_LINE_TYPE = {"title": "foxglove.LineType",
-              "oneOf": [{"title": "LINE_STRIP", "const": 0}, {"title": "LINE_LOOP", "const": 1},
-                        {"title": "LINE_LIST", "const": 2}]}
-_LINE = _obj("foxglove.LinePrimitive", {"type": _LINE_TYPE, "pose": _POSE, "thickness": _NUM,
-                                        "scale_invariant": _BOOL, "points": _arr(_POINT3),
-                                        "color": _COLOR, "colors": _arr(_COLOR),
-                                        "indices": _arr({"type": "integer", "minimum": 0})})
-_TEXT = _obj("foxglove.TextPrimitive", {"pose": _POSE, "billboard": _BOOL, "font_size": _NUM,
-                                        "scale_invariant": _BOOL, "color": _COLOR, "text": _STR})
-_KV = _obj("foxglove.KeyValuePair", {"key": _STR, "value": _STR})
-_ANY_OBJECT = {"type": "object"}
-_ENTITY = _obj("foxglove.SceneEntity", {
-    "timestamp": _TIME, "frame_id": _STR, "id": _STR, "lifetime": _DURATION, "frame_locked": _BOOL,
-    "metadata": _arr(_KV), "arrows": _arr(_ARROW), "cubes": _arr(_CUBE), "spheres": _arr(_ANY_OBJECT),
-    "cylinders": _arr(_CYLINDER), "lines": _arr(_LINE), "triangles": _arr(_ANY_OBJECT),
-    "texts": _arr(_TEXT), "models": _arr(_ANY_OBJECT)})
-_DELETION = _obj("foxglove.SceneEntityDeletion", {
-    "timestamp": _TIME, "type": {"title": "foxglove.SceneEntityDeletionType",
-                                 "oneOf": [{"title": "MATCHING_ID", "const": 0}, {"title": "ALL", "const": 1}]},
-    "id": _STR})
-_FRAME_TRANSFORM = _obj("foxglove.FrameTransform", {"timestamp": _TIME, "parent_frame_id": _STR,
-                                                    "child_frame_id": _STR, "translation": _VEC3,
-                                                    "rotation": _QUAT})
-
-
-def _top(schema: dict[str, Any], description: str) -> dict[str, Any]:
-    return {"title": schema["title"], "description": description, **schema}
-
-
-SCHEMAS: dict[str, dict[str, Any]] = {
-    SCENE_UPDATE: _top(_obj(SCENE_UPDATE, {"deletions": _arr(_DELETION), "entities": _arr(_ENTITY)}),
-                       "An update to the entities displayed in a 3D scene"),
-    FRAME_TRANSFORMS: _top(_obj(FRAME_TRANSFORMS, {"transforms": _arr(_FRAME_TRANSFORM)}),
-                           "An array of FrameTransform messages"),
-}
-
+# --- JSON schemas: the SDK's -------------------------------------------------------------------
 
 def schema_bytes(name: str) -> bytes:
-    """The schema record data of ``name`` (compact, deterministic JSON)."""
-    return json.dumps(SCHEMAS[name], separators=(",", ":")).encode()
+    """The schema record data of ``name``: the SDK's JSON schema (:mod:`recordings.live.schemas`)."""
+    from recordings.live.schemas import schema_bytes as sdk_schema_bytes
+    return sdk_schema_bytes(name)
 
 
 # --- message builders ----------------------------------------------------------------------
@@ -152,6 +94,10 @@ def _text(x: float, y: float, z: float, text: str, color: dict, size: float = 0.
 
 def _dump(msg: dict[str, Any]) -> bytes:
     return json.dumps(msg, separators=(",", ":")).encode()
+
+
+# The builders the live scene (recordings.live.frames) shares with the recorded channels.
+time_of, pose, color, entity, text, dump, rounded = _time, _pose, _color, _entity, _text, _dump, _r
 
 
 class FoxgloveDeriver:

@@ -75,6 +75,7 @@ def summarize(rec: Recording) -> dict[str, Any]:
         "file": str(rec.path),
         "complete": c.complete,
         "truncated": "" if c.complete else c.stop_reason,
+        "segments": [{"file": f, "complete": ok, "truncated": why} for f, ok, why in c.segments],
         "profile": c.header.profile if c.header else "",
         "library": c.header.library if c.header else "",
         "source": meta.get("source", ""),
@@ -113,6 +114,9 @@ def summarize(rec: Recording) -> dict[str, Any]:
 
 def format_info(s: dict[str, Any]) -> str:
     lines = [f"File:              {s['file']}{'' if s['complete'] else '  (TRUNCATED: ' + s['truncated'] + ')'}",
+             *([f"Segments:          {len(s['segments'])} read as one (a restarted recorder): "
+                + ", ".join(g["file"] + ("" if g["complete"] else " (cut short)") for g in s["segments"])]
+               if len(s.get("segments", ())) > 1 else []),
              f"Recorded by:       {s['source']}   ({s['library']})",
              f"Scenario:          {s['scenario']}   shield {s['shield']}   seed {s['seed']}",
              f"Completeness:      {s['completeness']}"

@@ -10,6 +10,7 @@ complete one is needed) raises :class:`~fleet.wire.errors.UserError` naming the 
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -190,9 +191,50 @@ def load(path: str | Path, allow_truncated: bool = False) -> Recording:
     for k in ("robots", "map_rows", "grid"):
         if k not in rec.meta:
             raise UserError(str(path), f"the 'run' metadata has no {k!r} key")
+    check_meta(rec.meta, str(path))
     for m in contents.messages:
         _index(rec, m.topic, m.data)
     return rec
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_cell(v: Any) -> bool:
+    return isinstance(v, list) and len(v) == 2 and all(_is_int(x) for x in v)
+
+
+def _is_state(v: Any, heading_optional: bool) -> bool:
+    """``[[x, y], heading]`` (a target's heading may be null)."""
+    return (isinstance(v, list) and len(v) == 2 and _is_cell(v[0])
+            and (_is_int(v[1]) or (heading_optional and v[1] is None)))
+
+
+def check_meta(meta: dict[str, Any], where: str) -> None:
+    """The 'run' metadata the tools read is of the right shape (metadata records carry no CRC,
+    so a corrupt byte there must be one UserError, not a traceback in ``fleet info``)."""
+    def bad(key: str, what: str) -> UserError:
+        return UserError(where, f"the 'run' metadata's {key!r} is not {what}")
+    rows, robots = meta["map_rows"], meta["robots"]
+    if not (isinstance(robots, list) and all(_is_int(r) for r in robots)):
+        raise bad("robots", "a list of robot ids")
+    if not (isinstance(rows, list) and rows and all(isinstance(r, str) and len(r) == len(rows[0]) for r in rows)):
+        raise bad("map_rows", "a list of equal-length rows")
+    for key, default in (("grid", 0.2), ("robot_radius", 0.0704), ("position_error", 0.02)):
+        v = meta.get(key, default)
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
+            raise bad(key, "a finite number of metres")
+    if "origin" in meta and not _is_cell(meta["origin"]):
+        raise bad("origin", "a cell [x, y]")
+    for key, optional in (("starts", False), ("targets", True)):
+        v = meta.get(key, {})
+        if not (isinstance(v, dict) and all(k.isdigit() and _is_state(s, optional) for k, s in v.items())):
+            raise bad(key, "a map of robot id to [[x, y], heading]")
+    try:
+        GridMap.from_rows(list(rows), float(meta["grid"]))
+    except ValueError as exc:
+        raise bad("map_rows", f"a map ({exc})") from None
 
 
 def _delivery_row(r: Any) -> tuple[int, int, int, str, int] | None:

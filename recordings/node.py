@@ -28,8 +28,9 @@ import enum
 from dataclasses import dataclass
 
 from fleet.wire import keys, protocol
+from fleet.wire.auth import NO_AUTH, Guard, Keyring
 from fleet.wire.errors import UserError
-from fleet.wire.sansio import Shutdown, Wake
+from fleet.wire.sansio import LogLine, Rejections, Shutdown, Wake
 
 IDLE_FLUSH_S = 0.25   # flush a partial tick after this long without samples (realtime runs)
 STOP_GRACE_S = 0.5    # after a stop message, keep writing until the fleet has been quiet this long
@@ -132,7 +133,12 @@ def tick_of(payload: bytes) -> int | None:
 class RecorderNode:
     """The recorder's decisions: what to write, when to flush a tick, when the recording ends."""
 
-    def __init__(self, prefix: str) -> None:
+    def __init__(self, prefix: str, keyring: Keyring = NO_AUTH) -> None:
+        # every sample checked (fleet.wire.auth): an authentic one is written opened (its payload,
+        # as without authentication, so every tool reads it); a dropped one is only counted, and
+        # the tally is written at the end on ``recorder/rejected``
+        self.guard = Guard(keyring)
+        self.last_ns = 0                 # the newest receive time (the tally's log time)
         self.prefix = prefix.strip("/")  # to make topics relative
         self.key_prefix = prefix          # to make key expressions, as given
         self.phase = RecorderPhase.WAITING
@@ -143,6 +149,8 @@ class RecorderNode:
         self.stop_reason = ""           # the first stop's: a signal's name or CONTROL_STOP
         self.stop_at: float | None = None   # when the stop was requested (``now``)
         self.last: float | None = None      # when the last sample came (the first event's ``now``)
+        self._log: list[LogLine] = []
+        self.bad = Rejections("recorder", self._say)  # malformed samples (still written), per reason
 
     # -- what the driver wires up -----------------------------------------------------------
     def subscription(self) -> str:
@@ -164,6 +172,14 @@ class RecorderNode:
             due.append(self.last + STOP_GRACE_S)
         return min(due, default=None)
 
+    def take_log(self) -> list[LogLine]:
+        """The log lines decided since the last call (at most one per reason and second)."""
+        lines, self._log = self._log, []
+        return lines
+
+    def _say(self, level: int, text: str) -> None:
+        self._log.append(LogLine(level, text))
+
     # -- events -------------------------------------------------------------------------------
     def handle(self, event: Event, now: float) -> list[Effect]:
         """Take one event at monotonic time ``now``; return the effects to carry out, in order."""
@@ -179,7 +195,15 @@ class RecorderNode:
         if isinstance(event, Wake):
             return self._on_wake(now)
         self.phase = RecorderPhase.CLOSED
-        return [Close()]
+        return self._tally() + [Close()]
+
+    def _tally(self) -> list[Effect]:
+        """The recorder's own authentication tally, written last (authentication on only)."""
+        g = self.guard
+        if not g.enabled:
+            return []
+        msg = protocol.Rejected(keys.RECORDER, self.tick or 0, g.gate.tally(), g.gate.duplicates)
+        return [Write(keys.RECORDER_REJECTED, self.last_ns, self.last_ns, protocol.encode(msg))]
 
     def _request_stop(self, reason: str, now: float) -> None:
         if not self.stop_reason:  # the first stop counts
@@ -192,11 +216,22 @@ class RecorderNode:
         topic = keys.topic_of(self.prefix, ev.key)  # the subscription is <prefix>/**
         out: list[Effect] = []
         if topic != keys.ALIVE and not topic.startswith("foxglove/"):  # foxglove/*: the writer derives it
-            out = self._write(topic, ev, now)
+            opened = self._open(ev)
+            out = [] if opened is None else self._write(topic, opened, now)
         if (self.phase is RecorderPhase.DRAINING and self.stop_reason != CONTROL_STOP
                 and now - self.stop_at >= STOP_GRACE_S):
             self.phase = RecorderPhase.STOPPED  # a signal: samples kept coming for the whole grace
         return out
+
+    def _open(self, ev: Received) -> Received | None:
+        """The sample with its authenticated payload, or None when the gate dropped it."""
+        self.last_ns = max(self.last_ns, ev.recv_ns)
+        if not self.guard.enabled:
+            return ev
+        base = self.prefix + "/"
+        rel = ev.key[len(base):] if ev.key.startswith(base) else ev.key
+        payload = self.guard.open(rel, ev.payload)
+        return None if payload is None else Received(ev.key, payload, ev.recv_ns)
 
     def _write(self, topic: str, ev: Received, now: float) -> list[Effect]:
         out: list[Effect] = []
@@ -205,6 +240,8 @@ class RecorderNode:
                 out.append(FlushTick(self.tick))
                 self.unflushed = 0
             self.tick = tick_of(ev.payload)
+            if self.tick is None:
+                self.bad.reject("malformed tick", "a world/tick sample that is no Tick (written as is)", now)
             self.ticks += 1
             if self.phase is RecorderPhase.WAITING:
                 self.phase = RecorderPhase.RECORDING
@@ -213,6 +250,7 @@ class RecorderNode:
         self.unflushed += 1
         if topic == keys.CONTROL and is_stop(ev.payload):
             self._request_stop(CONTROL_STOP, now)
+        self.bad.flush(now)
         return out
 
     def _on_wake(self, now: float) -> list[Effect]:

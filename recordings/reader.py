@@ -22,6 +22,7 @@ from mcap.stream_reader import breakup_chunk
 from fleet.wire.errors import UserError
 
 MAGIC = b"\x89MCAP0\r\n"
+MAX_CHUNK_BYTES = 1 << 30  # a chunk holds one tick; a larger declared size is a decompression bomb
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,8 @@ class McapContents:
     complete: bool = False        # a footer and the closing magic were read
     stop_offset: int = 0          # where reading stopped (file size when complete)
     stop_reason: str = ""         # why it stopped early ('' when complete)
+    segments: list[tuple[str, bool, str]] = field(default_factory=list)  # (path, complete, why)
+    boundaries: list[int] = field(default_factory=list)  # index in messages where segment 1, 2... start
 
     def channel_counts(self) -> dict[str, int]:
         out: dict[str, int] = {}
@@ -70,8 +73,61 @@ def _read_bytes(path: Path) -> bytes:
         raise UserError(str(path), f"cannot read: {exc.strerror}") from None
 
 
+def segment_path(path: str | Path, n: int) -> Path:
+    """Segment ``n`` of a recording: ``run.mcap`` itself for 0, then ``run.1.mcap``, ``run.2.mcap``
+    (a recorder restarted by ``fleet run --restart`` continues in the next one)."""
+    p = Path(path)
+    return p if n == 0 else p.with_name(f"{p.stem}.{n}{p.suffix}")
+
+
+def segments(path: str | Path) -> list[Path]:
+    """``path`` and every consecutive numbered segment of it that exists."""
+    out = [Path(path)]
+    while segment_path(path, len(out)).is_file():
+        out.append(segment_path(path, len(out)))
+    return out
+
+
 def scan(path: str | Path) -> McapContents:
-    """Read every complete, CRC-valid record of ``path``; raises UserError if it is not MCAP."""
+    """Read every complete, CRC-valid record of ``path`` and of its numbered segments, as one
+    recording (messages in segment order); raises UserError if one is not MCAP.  A segment cut
+    short by its recorder's death is expected: the whole is complete when the last one is."""
+    parts = [scan_file(p) for p in segments(path)]
+    out = parts[0]
+    out.segments = [(str(c.path), c.complete, c.stop_reason) for c in parts]
+    by_topic = {ch.topic: cid for cid, ch in out.channels.items()}
+    for c in parts[1:]:
+        remap = {}
+        for cid, ch in c.channels.items():
+            if ch.topic not in by_topic:
+                new = by_topic[ch.topic] = max(out.channels, default=0) + 1
+                out.channels[new] = Channel(id=new, topic=ch.topic, message_encoding=ch.message_encoding,
+                                            metadata=ch.metadata,
+                                            schema_id=ch.schema_id and _schema(out, c, ch.schema_id))
+            remap[cid] = by_topic[ch.topic]
+        out.boundaries.append(len(out.messages))
+        out.messages += [RawMessage(m.topic, remap[m.channel_id], m.log_time, m.publish_time,
+                                    m.sequence, m.data) for m in c.messages]
+        out.metadata += [m for m in c.metadata if m.name != "run"]
+        out.attachments += c.attachments
+        out.chunks += c.chunks
+        out.complete, out.stop_offset, out.stop_reason = c.complete, c.stop_offset, c.stop_reason
+    return out
+
+
+def _schema(out: McapContents, seg: McapContents, sid: int) -> int:
+    """The id in ``out`` of segment ``seg``'s schema ``sid`` (added when new)."""
+    s = seg.schemas[sid]
+    for oid, o in out.schemas.items():
+        if (o.name, o.encoding, o.data) == (s.name, s.encoding, s.data):
+            return oid
+    new = max(out.schemas, default=0) + 1
+    out.schemas[new] = Schema(id=new, data=s.data, encoding=s.encoding, name=s.name)
+    return new
+
+
+def scan_file(path: str | Path) -> McapContents:
+    """Read every complete, CRC-valid record of the one file ``path`` (see :func:`scan`)."""
     path = Path(path)
     data = _read_bytes(path)
     if not data.startswith(MAGIC):
@@ -120,6 +176,9 @@ def _take(out: McapContents, opcode: int, body: bytes) -> bool:
         _message(out, Message.read(stream, len(body)))
     elif opcode == Opcode.CHUNK:
         chunk = Chunk.read(stream)
+        if chunk.uncompressed_size > MAX_CHUNK_BYTES:
+            raise ValueError(f"chunk of {chunk.uncompressed_size} bytes uncompressed, the limit is "
+                             f"{MAX_CHUNK_BYTES}")
         records = breakup_chunk(chunk, validate_crc=True)
         out.chunks += 1
         for r in records:

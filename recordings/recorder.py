@@ -27,6 +27,7 @@ import sys
 import time
 from types import FrameType
 
+from fleet.wire.auth import NO_AUTH, Keyring
 from fleet.wire.errors import UserError
 from fleet.mission.options import add_scenario_args, network_from_args, scenario_from_args
 from recordings.node import (LISTENING, Close, Effect, Event, FlushTick, Received, RecorderNode, Shutdown, Signal,
@@ -45,6 +46,7 @@ def add_record_args(p: argparse.ArgumentParser) -> None:
     z.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="endpoint to listen on")
     z.add_argument("--mode", choices=("client", "peer"), default="client")
     z.add_argument("--zenoh-config", metavar="FILE.json5", help="a Zenoh config file (endpoints apply on top)")
+    z.add_argument("--credentials", metavar="FILE.json", help="the recorder's Zenoh identity (usrpwd or TLS)")
     z.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"the run's key prefix (default {DEFAULT_PREFIX})")
     o = p.add_argument_group("output")
     o.add_argument("--out", "-o", metavar="FILE.mcap",
@@ -59,11 +61,12 @@ def add_record_args(p: argparse.ArgumentParser) -> None:
     add_scenario_args(p)
 
 
-def zenoh_session(mode: str, connect: list[str], listen: list[str], config_file: str | None):
+def zenoh_session(mode: str, connect: list[str], listen: list[str], config_file: str | None,
+                  credentials: str | None = None):
     """A Zenoh session (``fleet.wire.zconfig``); a session that cannot open is bad input (exit 2)."""
     from fleet.wire.zconfig import open_session
     try:
-        return open_session(mode, connect, listen, config_file)
+        return open_session(mode, connect, listen, config_file, credentials)
     except UserError:
         raise
     except Exception as exc:  # zenoh raises ZError for unreachable endpoints and bad configs
@@ -79,8 +82,8 @@ class Recorder:
     listening; :meth:`finish` hands it the samples that arrived meanwhile and closes the file.
     """
 
-    def __init__(self, writer: McapRecorder, prefix: str) -> None:
-        self.writer, self.node = writer, RecorderNode(prefix)
+    def __init__(self, writer: McapRecorder, prefix: str, keyring: Keyring = NO_AUTH) -> None:
+        self.writer, self.node = writer, RecorderNode(prefix, keyring)
         self.samples: queue.SimpleQueue[Received] = queue.SimpleQueue()
         self.signalled = ""  # set by the signal handler, handed to the node by the main loop
 
@@ -138,19 +141,21 @@ def cmd_record(args: argparse.Namespace) -> int:
     out = args.out or str(default_path(sc.name))
     meta = run_metadata(sc, args.shield, args.seed, net, args.source,
                         completeness=getattr(args, "completeness", "reach"), **extra)
-    session = zenoh_session(args.mode, args.connect, args.listen, args.zenoh_config)
+    session = zenoh_session(args.mode, args.connect, args.listen, args.zenoh_config,
+                            getattr(args, "credentials", None))
     writer: McapRecorder | None = None
     old = {}
     try:
         # the node decides every tick's flush (FlushTick), so the writer does not flush by itself
         writer = McapRecorder(out, meta, sc.source, compression=args.compression,
                               foxglove_channels=not args.no_foxglove, flush_every_tick=False, fsync=args.fsync)
-        rec = Recorder(writer, args.prefix)
+        rec = Recorder(writer, args.prefix, getattr(args, "keyring", NO_AUTH))
 
         def on_signal(signum: int, _frame: FrameType | None) -> None:
             rec.request_stop(signal.Signals(signum).name)
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+        writer.warm_up()  # live only once every per-message path has run: no slow first tick
         sub = session.declare_subscriber(rec.node.subscription(), rec.on_sample)
         token = session.liveliness().declare_token(rec.node.token())
         print(f"recorder: recording {args.prefix}/** to {out}", file=sys.stderr, flush=True)

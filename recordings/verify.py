@@ -46,6 +46,15 @@ and on every recorded pose:
 
 9. ``centre distance below 2 r_d``: robot centres are at least 2 r_d apart;
 10. ``pose outside relation R``: |x - x^|, |y - y^| <= g/2 and |theta - theta^| <= 0.01 rad (Eq. 27).
+
+A recording in segments (a recorder restarted by ``fleet run --restart on-failure``) lacks the
+messages of the ticks around each restart: :func:`recorder_gaps` names them (``recording gap:
+ticks a..b, recorder restart``).  A check that needs a lost message is *not checkable* (counted
+per kind), never passed nor failed: checks 4 and 7 (and 5 under ``strict``) need the packets of
+tick k-1; checks 3, 5, 6 and 8 need robot i's knowledge of robot j, which is unknown from the
+gap until a recorded delivery (or rejoin) gives i something of j newer than the gap, because
+i may hold a packet whose fate was lost.  Checks 1, 2, 9 and 10 need no knowledge and are made
+on every recorded state (docs/recording.md says exactly what holds across a gap).
 """
 from __future__ import annotations
 
@@ -55,7 +64,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 from fleet.safety.ledger import Ledger
-from recordings.model import Recording
+from fleet.wire import keys
+from recordings.model import Recording, message_tick
 from robot_agent.grid import Cell
 from robot_agent.packet import Packet
 
@@ -93,6 +103,18 @@ class Finding:
         return f"tick {self.tick}: {self.kind}: {robots} at {cells} [{self.view}]{extra}"
 
 
+@dataclass(frozen=True)
+class Gap:
+    """Ticks ``first..last`` not fully recorded: a recorder restart between two segments."""
+
+    first: int
+    last: int
+    why: str = "recorder restart"
+
+    def __str__(self) -> str:
+        return f"recording gap: ticks {self.first}..{self.last}, {self.why}"
+
+
 @dataclass
 class Report:
     ticks: int = 0
@@ -106,6 +128,9 @@ class Report:
     knowledge: str = FROM_DELIVERIES    # where the robots' knowledge was rebuilt from
     packets_checked: int = 0
     findings: list[Finding] = field(default_factory=list)
+    gaps: list[Gap] = field(default_factory=list)
+    unchecked: dict[str, int] = field(default_factory=dict)  # kind -> checks not checkable (gaps)
+    unchecked_at: set[tuple[int, str, int]] = field(default_factory=set)  # (tick, kind, robot)
 
     @property
     def ok(self) -> bool:
@@ -156,8 +181,47 @@ def _arrivals(rec: Recording) -> dict[int, dict[int, list[Packet]]]:
     return out
 
 
+def fully_recorded(rec: Recording, t: int) -> bool:
+    """Whether tick t's ``Tick``, its ``Delivery`` and every packet the delivery forwards are recorded."""
+    if t not in rec.tick_messages or t not in rec.deliveries:
+        return False
+    sent = rec.packets.get(t, {})
+    return all(s in sent for s, _r, copies, _why, _late in rec.deliveries[t] if copies > 0)
+
+
+def recorder_gaps(rec: Recording) -> list[Gap]:
+    """The ticks lost at each segment boundary: after the last fully recorded tick of the segments
+    before it, up to the first fully recorded tick after that (or the end of the recording).
+
+    Only segment boundaries make gaps: a single file missing a tick's messages is checked as it
+    is (a deleted delivery or packet stays a finding, never an excuse).
+    """
+    c = rec.contents
+    if not c.boundaries:
+        return []
+    bounds = [0, *c.boundaries, len(c.messages)]
+    full = sorted(t for t in rec.ticks if fully_recorded(rec, t))
+    end = max(rec.ticks, default=-1)
+    out: list[Gap] = []
+    lo = -1
+    for s in range(len(bounds) - 2):  # the boundary after segment s
+        seg = [message_tick(m.topic, m.data) for m in c.messages[bounds[s]:bounds[s + 1]] if m.topic == keys.TICK]
+        top = max((t for t in seg if t is not None), default=lo)
+        lo = max([lo, *(t for t in full if t <= top)])
+        hi = next((t for t in full if t > lo), end + 1)
+        if hi > lo + 1 and not (out and out[-1].last >= hi - 1):
+            out.append(Gap(lo + 1, hi - 1))
+    return out
+
+
 class Knowledge:
-    """The :class:`fleet.safety.ledger.Ledger` driven through a recording, one tick at a time."""
+    """The :class:`fleet.safety.ledger.Ledger` driven through a recording, one tick at a time.
+
+    Across a recording gap (:func:`recorder_gaps`), ``unsure[i]`` holds the robots j whose
+    packet robot i may hold without the recording saying so: from the gap's first tick until the
+    ledger's memory of j in i is newer than the gap (``reach``), or while tick k-1 is lost
+    (``strict``).  Checks that need those pairs are counted in ``unchecked``, not made.
+    """
 
     def __init__(self, rec: Recording) -> None:
         self.rec = rec
@@ -173,6 +237,18 @@ class Knowledge:
         self.ledger = Ledger(rec.grid, roster, starts, self.completeness, rec.meta.get("shield") == "beta")
         self.arrivals = _arrivals(rec)
         self.halted: dict[int, int] = {}
+        self.gaps = recorder_gaps(rec)
+        self.lost = {t for g in self.gaps for t in range(g.first, g.last + 1)}
+        self.unsure: dict[int, set[int]] = {i: set() for i in roster}
+        self.gap_end = -1
+        self.unchecked: dict[str, int] = {}
+        self.unchecked_at: set[tuple[int, str, int]] = set()  # (tick, kind, robot) not checked
+
+    def not_checkable(self, k: int, kind: str, robot: int, n: int = 1) -> None:
+        """Count ``n`` checks of ``kind`` on ``robot``'s tick k that need a message lost in a gap."""
+        if n:
+            self.unchecked[kind] = self.unchecked.get(kind, 0) + n
+            self.unchecked_at.add((k, kind, robot))
 
     def ticks(self, first: int, last: int) -> Iterator[int]:
         """Advance the ledger through ticks ``first..last``; yields each tick once it is begun."""
@@ -180,20 +256,42 @@ class Knowledge:
             halted, rejoined = self.rec.news(k)  # the ledger gives a rejoined robot an empty memory
             self.halted = halted
             self.ledger.begin(k, self.arrivals.get(k, {}), halted, rejoined)
+            self._settle(k)
             yield k
 
+    def _settle(self, k: int) -> None:
+        """Which pairs are unknown at tick k (see the class docstring)."""
+        mem = self.ledger.mem
+        begun = [g for g in self.gaps if g.first <= k and g.last > self.gap_end]  # (the first
+        if begun:                                  # tick verified may be inside the first gap)
+            self.gap_end = max(g.last for g in begun)
+            self.unsure = {i: set(mem[i]) for i in mem}
+        if self.completeness == STRICT:
+            self.unsure = {i: set(mem[i]) if k - 1 in self.lost else set() for i in mem}
+            return
+        self.unsure = {i: {j for j in js if mem[i][j].tick <= self.gap_end} for i, js in self.unsure.items()}
+
     def why_not(self, i: int, c: Cell) -> str:
-        return self.ledger.why_not(i, c) if i in self.ledger.mem else "not in the roster"
+        """What forbade i's move into c, leaving out the robots i's knowledge of is unknown."""
+        if i not in self.ledger.mem:
+            return "not in the roster"
+        skip = frozenset(self.unsure.get(i, ()))
+        if skip:
+            k = self.ledger.tick
+            for kind in (INCOMPLETE, REACH_SET) if self.completeness == STRICT else (REACH_SET, BLOCKED):
+                self.not_checkable(k, kind, i, len(skip))
+        return self.ledger.why_not(i, c, skip)
 
     def known_cells(self, i: int) -> set[Cell]:
         """Robot i's last known cells of the others: under strict only of the packets of k-1 held."""
         led = self.ledger
         if i not in led.mem:
             return set()
+        unsure = self.unsure.get(i, set())
         if self.completeness == STRICT:
             return {tuple(kn.cell) for j, kn in led.mem[i].items()
-                    if led.copies[i].get(j) == 1 and kn.tick == led.tick - 1}
-        return {tuple(kn.cell) for kn in led.mem[i].values()}
+                    if led.copies[i].get(j) == 1 and kn.tick == led.tick - 1 and j not in unsure}
+        return {tuple(kn.cell) for j, kn in led.mem[i].items() if j not in unsure}
 
 
 _MR = re.compile(r"MR(\d+)")
@@ -213,6 +311,37 @@ def _ledger_findings(k: int, i: int, c: Cell, why: str, completeness: str, view:
     return [Finding(k, REACH_SET, (i, *other), (c,), view, why)]
 
 
+def _announced(rec: Recording, k: int, i: int, c: Cell, prev: dict[int, tuple[Packet, bytes]],
+               before: dict[int, Cell], view: str, know: Knowledge) -> list[Finding]:
+    """Checks 4, 7 (and 5 under strict) of mover i into c, against the packets of tick k-1.
+
+    When tick k-1 was lost in a recording gap a missing packet may have been sent: the checks that
+    need it are not checkable (counted), and only the recorded packets are checked.
+    """
+    out = []
+    lost = k - 1 in know.lost
+    strict = know.completeness == STRICT
+    mine = prev.get(i)
+    if mine is None and lost:
+        know.not_checkable(k, UNANNOUNCED, i)
+    elif mine is None or tuple(mine[0].next_cell) != c:
+        why = (f"no packet of tick {k - 1}" if mine is None
+               else f"announced ({mine[0].next_cell[0]}, {mine[0].next_cell[1]})")
+        out.append(Finding(k, UNANNOUNCED, (i,), (c,), view, why))
+    if lost:
+        missing = sum(j not in prev for j in rec.roster if j != i)
+        know.not_checkable(k, ANNOUNCED_BY_OTHER, i, missing)
+        know.not_checkable(k, BLOCKED, i, missing if strict else 0)
+    for j, (p, _) in sorted(prev.items()):
+        if j == i:
+            continue
+        if strict and c in {tuple(b) for b in p.blocked}:
+            out.append(Finding(k, BLOCKED, (i, j), (c,), view, f"blocked by MR{j}"))
+        if tuple(p.next_cell) == c and before.get(j) != c:
+            out.append(Finding(k, ANNOUNCED_BY_OTHER, (i, j), (c,), view, f"MR{j} announced it at tick {k - 1}"))
+    return out
+
+
 def check_transition(rec: Recording, k: int, before: dict[int, Cell], after: dict[int, Cell],
                      view: str, know: Knowledge) -> tuple[list[Finding], int]:
     """Checks 1-7 for tick k (``know`` begun at tick k); returns the findings and the translations."""
@@ -223,23 +352,10 @@ def check_transition(rec: Recording, k: int, before: dict[int, Cell], after: dic
             if a < b and after[a] == before[b] and after[b] == before[a]:
                 out.append(Finding(k, KINDS[1], (a, b), (before[a], before[b]), view))
     prev = rec.packets.get(k - 1, {})
-    strict = know.completeness == STRICT
     for i in movers:
         c = after[i]
         out.extend(_ledger_findings(k, i, c, know.why_not(i, c), know.completeness, view))
-        mine = prev.get(i)
-        if mine is None or tuple(mine[0].next_cell) != c:
-            why = (f"no packet of tick {k - 1}" if mine is None
-                   else f"announced ({mine[0].next_cell[0]}, {mine[0].next_cell[1]})")
-            out.append(Finding(k, UNANNOUNCED, (i,), (c,), view, why))
-        for j, (p, _) in sorted(prev.items()):
-            if j == i:
-                continue
-            if strict and c in {tuple(b) for b in p.blocked}:
-                out.append(Finding(k, BLOCKED, (i, j), (c,), view, f"blocked by MR{j}"))
-            if tuple(p.next_cell) == c and before.get(j) != c:
-                out.append(Finding(k, ANNOUNCED_BY_OTHER, (i, j), (c,), view,
-                                   f"MR{j} announced it at tick {k - 1}"))
+        out.extend(_announced(rec, k, i, c, prev, before, view, know))
     return out, len(movers)
 
 
@@ -251,6 +367,7 @@ def check_announcements(rec: Recording, k: int, know: Knowledge) -> tuple[list[F
         nxt = tuple(p.next_cell)
         if nxt == tuple(p.cell):
             continue
+        know.not_checkable(k, ANNOUNCED_OTHERS_CELL, i, len(know.unsure.get(i, ())))
         if nxt in know.known_cells(i):
             owners = sorted(j for j, kn in know.ledger.mem.get(i, {}).items() if tuple(kn.cell) == nxt)
             out.append(Finding(k, ANNOUNCED_OTHERS_CELL, (i, *owners), (nxt,), PACKETS_VIEW,
@@ -289,7 +406,8 @@ def verify(rec: Recording) -> Report:
     """Every invariant over the whole recording; the report lists every finding."""
     know = Knowledge(rec)
     report = Report(robots=len(rec.roster), completeness=know.completeness,
-                    knowledge=FROM_DELIVERIES if rec.has_deliveries else FROM_DECISIONS)
+                    knowledge=FROM_DELIVERIES if rec.has_deliveries else FROM_DECISIONS,
+                    gaps=know.gaps, unchecked=know.unchecked, unchecked_at=know.unchecked_at)
     ticks = rec.ticks
     report.ticks = len(ticks)
     final = {i: c for i, (c, _) in rec.final_cells().items()}
@@ -343,6 +461,11 @@ def format_report(rec: Recording, report: Report) -> str:
                      f"; minimum centre distance {md} (2 r_d = {2 * rec.r_d:.4f} m)")
     else:
         lines.append("  no poses recorded: distance and relation R not checked")
+    for g in report.gaps:
+        lines.append(f"  {g}")
+    if report.unchecked:
+        what = ", ".join(f"{kind} {n}" for kind, n in sorted(report.unchecked.items()))
+        lines.append(f"  not checkable (they need messages lost in a gap): {sum(report.unchecked.values())} ({what})")
     if rec.events:
         lines.append(f"  note: the run's own monitors recorded {len(rec.events)} event(s) on world/event")
     return "\n".join(lines)
@@ -358,6 +481,8 @@ def report_json(rec: Recording, report: Report) -> dict:
             "completeness": report.completeness, "knowledge": report.knowledge,
             "packets_checked": report.packets_checked,
             "kinds": sorted({f.kind for f in report.findings}),
+            "gaps": [{"first": g.first, "last": g.last, "why": g.why, "text": str(g)} for g in report.gaps],
+            "not_checkable": dict(sorted(report.unchecked.items())),
             "first": None if f is None else {"tick": f.tick, "kind": f.kind, "robots": list(f.robots),
                                              "cells": [list(c) for c in f.cells], "view": f.view,
                                              "detail": f.detail, "text": str(f)}}

@@ -18,6 +18,7 @@ the same inside the writer for callers without a node.
 """
 from __future__ import annotations
 
+import io
 import json
 import os
 import sys
@@ -32,6 +33,7 @@ from mcap.writer import CompressionType, Writer
 from fleet.wire import keys
 from fleet.wire.errors import UserError
 from recordings import foxglove
+from recordings.live.recorded import RecordedScene
 from robot_agent.memory import COMPLETENESS, REACH
 
 TICK_NS = 1_000_000_000
@@ -71,7 +73,8 @@ class McapRecorder:
             self._fh = open(self.path, "wb")
         except OSError as exc:
             raise UserError(str(path), f"cannot write recording: {exc.strerror}") from None
-        self._w = Writer(self._fh, chunk_size=chunk_size, compression=COMPRESSIONS[compression])
+        self._compression = COMPRESSIONS[compression]
+        self._w = Writer(self._fh, chunk_size=chunk_size, compression=self._compression)
         self._w.start(profile=PROFILE, library=f"as-shield-fleet {versions()['as-shield-fleet']}")
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
@@ -82,6 +85,7 @@ class McapRecorder:
             self._w.add_attachment(now, now, "scenario.toml", "application/toml", scenario_source.encode())
         self._w.flush()  # header, metadata and attachment are on disk before the first message
         self._deriver = foxglove.FoxgloveDeriver.from_meta(run_meta) if foxglove_channels else None
+        self._scene = RecordedScene.from_meta(run_meta) if foxglove_channels else None  # foxglove/scene
         self.flush_every_tick, self.fsync = flush_every_tick, fsync
         self.count = 0          # raw messages written
         self.ticks = 0          # world/tick messages written
@@ -120,6 +124,12 @@ class McapRecorder:
             for ftopic, data in self._deriver.derive(topic, payload, log_time_ns):
                 cid = self.channel(ftopic, foxglove.MESSAGE_ENCODING, foxglove.TOPIC_SCHEMAS[ftopic])
                 self._add(cid, log_time_ns, data, log_time_ns)
+        if self._scene is not None:
+            self._add_scene(self._scene.derive(topic, payload, log_time_ns))
+
+    def _add_scene(self, frames: list[tuple[str, str, bytes, int]]) -> None:
+        for ftopic, schema, data, ns in frames:
+            self._add(self.channel(ftopic, foxglove.MESSAGE_ENCODING, schema), ns, data, ns)
 
     def end_tick(self) -> None:
         """Close the chunk in progress and hand it to the OS (and the disk, with ``fsync``)."""
@@ -130,6 +140,26 @@ class McapRecorder:
             os.fsync(self._fh.fileno())
         self._unflushed = 0
 
+    def warm_up(self) -> None:
+        """Run every per-message code path once, off the file, before the recorder says it is live.
+
+        Why: a recorder's first messages took 5-30 ms each on an idle machine (imports, the SDK's
+        schemas, the map scene, the first zstd chunk), ten times that under load, while lock-step
+        ticks take about 30 ms: a recorder killed a few ticks in had written nothing.  The derived
+        messages and the scratch chunk go to memory and are dropped; the file is untouched.
+        """
+        if self._deriver is not None:
+            scratch = foxglove.FoxgloveDeriver(self._deriver.grid, self._deriver.roster, self._deriver.r_d,
+                                               self._deriver.targets)
+            for sample in _warm_samples(self._deriver):
+                scratch.derive(*sample)
+            for name in set(foxglove.TOPIC_SCHEMAS.values()):
+                foxglove.schema_bytes(name)
+        w = Writer(io.BytesIO(), compression=self._compression)
+        w.start()
+        w.add_message(w.register_channel("warm-up", ENCODING, 0), 0, b"\x80" * 64, 0, 0)
+        w.flush()
+
     def sink(self, key: str, payload: bytes, tick: int) -> None:
         """The ``fleet.runtime.sim`` sink: relative key, payload, tick (logged at ``tick * TICK_NS``)."""
         self.write(keys.topic_of("", key), payload, tick * TICK_NS)
@@ -137,9 +167,22 @@ class McapRecorder:
     def close(self) -> None:
         """Write the summary and indexes: the file is complete and indexed."""
         if not self.closed:
+            if self._scene is not None:
+                self._add_scene(self._scene.finish())  # the ticks a run without a summary left
             self._w.finish()
             self._fh.close()
             self.closed = True
+
+
+def _warm_samples(d: foxglove.FoxgloveDeriver) -> list[tuple[str, bytes, int]]:
+    """A ``Poses`` and a ``Decision`` of the run's roster, for :meth:`McapRecorder.warm_up`."""
+    from fleet.wire import protocol
+    cell = next(iter(d.grid.free_cells()), (0, 0))
+    rows = tuple((i, 0.0, 0.0, 0.0, cell[0], cell[1], 0) for i in d.roster)
+    poses = protocol.encode(protocol.Poses(0, rows, 0.0))
+    dec = protocol.encode(protocol.Decision(0, d.roster[0], cell, 0, 0, 0, False, False, "", "", cell,
+                                            (cell,), ((cell[0], cell[1], 0),), ()))
+    return [(keys.POSES, poses, 0), (keys.DECISION, dec, 0)]
 
 
 def robot_params(sc, shield: str) -> dict[str, Any]:

@@ -21,8 +21,9 @@ from collections import Counter
 from dataclasses import replace
 
 from fleet.wire import keys, protocol
+from fleet.wire.auth import NO_AUTH, Guard, Keyring, robot_name
 from fleet.wire.records import decision_message
-from fleet.wire.sansio import ERROR, INFO, WARNING, LogLine, Out, Received, Shutdown
+from fleet.wire.sansio import ERROR, INFO, WARNING, LogLine, Out, Received, Rejections, Shutdown
 from robot_agent.abstraction import State
 from robot_agent.memory import NO_NEWS, TickNews
 from robot_agent.packet import Packet, PacketError, decode_packet, encode_packet
@@ -46,6 +47,7 @@ class RobotPhase(enum.Enum):
 
     WAITING_FOR_TICK = "waiting for tick"        # needs Tick(k), Poses(k) (+ final inbox k-1)
     STEPPED_AWAITING_MOTION = "awaiting motion"  # stepped tick k, needs Poses(k+1) to announce
+    REJOINING = "rejoining"                      # (re)started or halted: asks the world to rejoin
     STOPPED = "stopped"                          # a stop message came: nothing more is decided
 
 
@@ -64,7 +66,7 @@ def state_digest(state: RobotState, pending: list[bytes], k: int | None = None) 
     pk: list[object] = []
     for b in pending:
         try:
-            pk.append(canon(decode_packet(b)))
+            pk.append(canon(b if isinstance(b, Packet) else decode_packet(b)))
         except PacketError:
             pk.append(b)
     st = replace(state, tick=0, seq=0, memory=tuple((j, canon(p)) for j, p in state.memory))
@@ -72,14 +74,15 @@ def state_digest(state: RobotState, pending: list[bytes], k: int | None = None) 
     return int.from_bytes(hashlib.blake2b(text.encode(), digest_size=8).digest(), "big") >> 1
 
 
-def decode_items(raw: list[bytes]) -> tuple[list[Packet | bytes], list[Packet]]:
+def decode_items(raw: list[Packet | bytes]) -> tuple[list[Packet | bytes], list[Packet]]:
     """(what step() receives: each packet decoded, undecodable bytes kept in place for the core
-    to reject, the decoded packets alone for the Decision record)."""
+    to reject, the decoded packets alone for the Decision record).  Items already decoded (the
+    authenticated path decodes on arrival, to check the sender) pass as they are."""
     items: list[Packet | bytes] = []
     packets: list[Packet] = []
     for b in raw:
         try:
-            p = decode_packet(b)
+            p = b if isinstance(b, Packet) else decode_packet(b)
         except PacketError:
             items.append(b)
             continue
@@ -97,14 +100,22 @@ def tick_news(msg: protocol.Tick) -> TickNews:
 class RobotNode:
     """One robot's decisions between messages: when to step, what to send, what to withhold."""
 
-    def __init__(self, cfg: RobotConfig, start: State, seed: int, realtime: bool) -> None:
+    def __init__(self, cfg: RobotConfig, start: State, seed: int, realtime: bool,
+                 keyring: Keyring = NO_AUTH, seq0: int = 0, rejoin: int | None = None) -> None:
+        """``rejoin``: a restarted controller, which asks the world to rejoin (section 3b) with
+        this nonce (the driver draws it) and starts with an empty memory in the tick it names."""
         self.cfg, self.seed, self.realtime = cfg, seed, realtime
         self.me = me = cfg.robot_id
+        self.nonce = rejoin or 0              # the request's nonce (+1 for every later request)
+        self.fresh_at: int | None = None      # the tick the world rejoined this controller at
+        # sealed messages out, every message and every peer's packet checked in (fleet.wire.auth)
+        self.guard = Guard(keyring, seq0, keys.robot_key(keys.ROBOT_REJECTED, me))
+        self._key_of: dict[Source, str] | None = None
         self.phase = RobotPhase.WAITING_FOR_TICK
         self.state = RobotState.initial(*start)
         self.sensed: dict[int, State] = {}       # tick -> my pose the world reported
         self.finals: set[int] = set()            # ticks whose final inbox came (lock-step)
-        self.pending: list[bytes] = []           # delivered since the last step
+        self.pending: list[Packet | bytes] = []  # delivered since the last step
         self.news: dict[int, TickNews] = {}      # tick -> its halted/rejoined robots
         self.latest_tick = -1                    # the newest Tick the world started
         self.next_tick = 0
@@ -113,11 +124,15 @@ class RobotNode:
         self.reject_reasons: Counter[str] = Counter()  # since the last summary line
         self.reject_logged = -float("inf")
         self._log: list[LogLine] = []
+        self.bad = Rejections(f"robot {me}", self._say)  # messages dropped, per reason
         self.k_decision = keys.robot_key(keys.DECISION, me)
         self.k_cmd = keys.robot_key(keys.COMMAND, me)
         self.k_packet = keys.robot_key(keys.PACKET, me)
         self.k_withheld = keys.robot_key(keys.WITHHELD, me)
         self.k_digest = keys.robot_key(keys.DIGEST, me)
+        self.k_rejoin = keys.robot_key(keys.REJOIN, me)
+        if rejoin is not None:
+            self.phase = RobotPhase.REJOINING
 
     # -- what the driver wires up -----------------------------------------------------------
     def subscriptions(self) -> dict[str, Source]:
@@ -127,7 +142,8 @@ class RobotNode:
 
     def publications(self) -> list[str]:
         """The keys this node may put on (declared up front by the driver)."""
-        out = [self.k_decision, self.k_cmd, self.k_packet, self.k_withheld]
+        out = [self.k_decision, self.k_cmd, self.k_packet, self.k_withheld, self.k_rejoin]
+        out += [self.guard.report_key] if self.guard.enabled else []
         return out + [self.k_digest] if self.cfg.shield == ALPHA else out
 
     def take_log(self) -> list[LogLine]:
@@ -137,53 +153,113 @@ class RobotNode:
 
     # -- events -------------------------------------------------------------------------------
     def handle(self, event: Received | Shutdown, now: float) -> list[Out]:
-        """Take one event at monotonic time ``now``; return the messages to put, in order."""
+        """Take one event at monotonic time ``now``; return the messages to put, in order.
+
+        A received message first passes the guard (authentic, from its key's owner, fresh); a
+        dropped one is only counted.  What goes out is sealed, with the tally when it changed.
+        """
+        g = self.guard
+        if isinstance(event, Received) and g.enabled:
+            if self._key_of is None:  # each subscription is one exact key
+                self._key_of = {src: k for k, src in self.subscriptions().items()}
+            payload = g.open(self._key_of[event.source], event.payload)
+            if payload is None:
+                return g.seal(g.report(self.next_tick), self.next_tick)
+            event = Received(event.source, payload, event.key)
+        out = self._handle(event, now)
+        if not g.enabled:
+            return out
+        last = isinstance(event, Shutdown)  # the whole tally as it stops: nothing counted goes unreported
+        return g.seal(out + (g.final_report(self.next_tick) if last else g.report(self.next_tick)), self.next_tick)
+
+    def start(self) -> list[Out]:
+        """What goes out before any event: a restarted controller's first rejoin request."""
+        if self.phase is not RobotPhase.REJOINING:
+            return []
+        out = [self._rejoin_request()]
+        return self.guard.seal(out, self.next_tick) if self.guard.enabled else out
+
+    def _handle(self, event: Received | Shutdown, now: float) -> list[Out]:
         if isinstance(event, Shutdown):
             self.phase = RobotPhase.STOPPED
             self._log_rejections(now, force=True)
+            self.bad.flush(now, force=True)
             self._say(INFO, f"robot {self.me}: stopped at tick {self.next_tick} ({self.rejected} "
                             f"packets rejected, {self.withheld} withheld)")
             return []
         if self.phase is RobotPhase.STOPPED:
             return []
-        out = self._on(event)
-        if self.phase is not RobotPhase.STOPPED:
+        out = self._on(event, now)
+        self.bad.flush(now)
+        if self.phase not in (RobotPhase.STOPPED, RobotPhase.REJOINING):
             out += self._advance(now)
         return out
 
     def _say(self, level: int, text: str) -> None:
         self._log.append(LogLine(level, text))
 
-    def _on(self, ev: Received) -> list[Out]:
+    def _on(self, ev: Received, now: float) -> list[Out]:
         """Record what one message says; only a final inbox under alpha answers at once."""
         try:
             msg = protocol.decode(ev.payload)
         except protocol.MessageError as exc:
-            self._say(WARNING, f"robot {self.me}: undecodable {ev.source.value} message: {exc}")
+            self.bad.reject(f"undecodable {ev.source.value}",
+                            f"undecodable {ev.source.value} message: {exc}", now)
             return []
         if ev.source is Source.POSES and isinstance(msg, protocol.Poses):
-            self._on_poses(msg)
+            self._on_poses(msg, now)
         elif ev.source is Source.INBOX and isinstance(msg, protocol.Inbox):
             return self._on_inbox(msg)
         elif ev.source is Source.TICK and isinstance(msg, protocol.Tick):
             self.latest_tick = max(self.latest_tick, msg.tick)
             if msg.halted or msg.rejoined:
                 self.news[msg.tick] = tick_news(msg)
+            return self._on_tick_news(msg)
         elif ev.source is Source.CONTROL and isinstance(msg, protocol.Control):
             if msg.command == "stop":
                 self.phase = RobotPhase.STOPPED
+        else:
+            self.bad.reject(f"unexpected on {ev.source.value}",
+                            f"unexpected {type(msg).__name__} on {ev.source.value}: dropped", now)
         return []
 
-    def _on_poses(self, msg: protocol.Poses) -> None:
+    # -- halted and rejoined (docs/semantics.md 3b) -------------------------------------------
+    def _on_tick_news(self, msg: protocol.Tick) -> list[Out]:
+        """Rejoining: start afresh in the tick that names me rejoined, else ask again.  Running:
+        a Tick that lists me halted means the world ignores my commands (I was frozen or cut
+        off), so I drop my state and ask to rejoin, as a restarted controller does."""
+        me = self.me
+        if self.phase is RobotPhase.REJOINING:
+            if any(int(r[0]) == me for r in msg.rejoined):
+                self._rejoined_at(msg.tick)
+                return []
+            return [self._rejoin_request()]
+        if self.phase is not RobotPhase.STOPPED and any(int(r) == me for r, _ in msg.halted):
+            self._say(WARNING, f"robot {me}: the world halted me (Tick {msg.tick}): asking to rejoin")
+            self.phase, self.awaiting, self.nonce = RobotPhase.REJOINING, None, self.nonce + 1
+            return [self._rejoin_request()]
+        return []
+
+    def _rejoin_request(self) -> Out:
+        return Out(self.k_rejoin, protocol.encode(protocol.Rejoin(self.me, self.nonce)))
+
+    def _rejoined_at(self, k: int) -> None:
+        """The world rejoined me at tick k: step k from my sensed pose with an empty memory."""
+        self._say(WARNING, f"robot {self.me}: rejoined at tick {k}")
+        self.phase, self.fresh_at, self.next_tick, self.awaiting = RobotPhase.WAITING_FOR_TICK, k, k, None
+        for t in [t for t in self.sensed if t < k]:
+            del self.sensed[t]
+
+    def _on_poses(self, msg: protocol.Poses, now: float) -> None:
         for row in msg.poses:
             if row[0] == self.me:
                 self.sensed[msg.tick] = ((row[4], row[5]), row[6])
                 return
-        self._say(ERROR, f"robot {self.me}: no pose for me in Poses({msg.tick})")
+        self.bad.reject("no pose for me", f"no pose for me in Poses({msg.tick})", now, ERROR)
 
     def _on_inbox(self, msg: protocol.Inbox) -> list[Out]:
         """Queue the packets; under lock-step alpha a final inbox completes tick k+1's digest."""
-        self.pending.extend(msg.packets)
+        self.pending.extend(self._open_packets(msg.packets))
         if not msg.final:
             return []
         self.finals.add(msg.tick)
@@ -191,6 +267,27 @@ class RobotNode:
             return []
         d = state_digest(self.state, self.pending, msg.tick + 1)
         return [Out(self.k_digest, protocol.encode(protocol.Digest(msg.tick + 1, self.me, d)))]
+
+    def _open_packets(self, sealed: tuple[bytes, ...]) -> list[Packet | bytes]:
+        """Every peer's packet checked end to end: sealed by the robot it names (an identical copy
+        is the relay's duplication and passes, as without authentication)."""
+        if not self.guard.enabled:
+            return list(sealed)
+        gate, out = self.guard.gate, []
+        for b in sealed:
+            got = gate.open_packet(b)
+            if got is None:
+                continue
+            try:
+                p = decode_packet(got.payload)
+            except PacketError:
+                out.append(got.payload)  # authentic but malformed: step() rejects it, as before
+                continue
+            if robot_name(p.sender) != got.sender:
+                gate.count("wrong-sender")
+                continue
+            out.append(p)
+        return out
 
     # -- the loop ---------------------------------------------------------------------------
     def _advance(self, now: float) -> list[Out]:
@@ -222,7 +319,7 @@ class RobotNode:
             sensed = self.sensed.get(k) or self.sensed.get(max(self.sensed, default=-1))
             return None if sensed is None else (k, sensed)
         sensed = self.sensed.get(k)
-        if sensed is None or (k > 0 and k - 1 not in self.finals):
+        if sensed is None or (k > 0 and k - 1 not in self.finals and k != self.fresh_at):
             return None
         return k, sensed
 
@@ -233,6 +330,8 @@ class RobotNode:
         self.finals.discard(k - 1)
         # skipped ticks (realtime): no packet of tick k-1 went out, so nothing is announced for k
         st = self.state if self.state.tick == k else replace(self.state, tick=k, announced=None)
+        if k == self.fresh_at:  # section 3b: a new controller, an empty memory, in its cell
+            st = replace(RobotState.initial(*sensed), tick=k)
         news = self.news.pop(k, NO_NEWS)
         res = step(self.cfg, st, items, sensed, tick_rng(self.seed, self.me, k), news)
         if res.rejected:

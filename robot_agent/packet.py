@@ -6,17 +6,25 @@ schema version; :func:`decode_packet` rejects anything malformed with :class:`Pa
 :func:`assemble_inbox` applies the completeness contract: only one well-formed packet per other
 robot for the expected tick counts; late, duplicated, stale, malformed or unknown-sender packets
 count as missing.
+
+The decoder assumes an adversary: a payload over :data:`MAX_PACKET_BYTES` is rejected unread, and
+the rest is decoded by msgspec (a pure codec: no I/O) into a typed struct, so every field's type
+is checked in one C pass and the error names the field.
 """
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Annotated, Any
 
 import msgpack
+import msgspec
 
 from robot_agent.grid import Cell
 
 SCHEMA_VERSION = 1
+MAX_PACKET_BYTES = 1 << 20  # a packet is a few hundred bytes; 1 MiB holds a 170 000-cell path
 
 
 class PacketError(ValueError):
@@ -49,15 +57,12 @@ class Packet:
         """Inverse of :meth:`to_wire`; raises PacketError naming the bad field."""
         if not isinstance(m, dict):
             raise PacketError("packet is not a map")
-        if m.get("v") != SCHEMA_VERSION:
-            raise PacketError(f"packet schema version {m.get('v')!r}, expected {SCHEMA_VERSION}")
         try:
-            return Packet(sender=_int(m, "s"), tick=_int(m, "k"), seq=_int(m, "q"),
-                          cell=_cell(m["c"], "c"), heading=_heading(m),
-                          next_cell=_cell(m["n"], "n"), blocked=_cells(m["b"], "b"),
-                          path=_cells(m["t"], "t"), waiting=_bool(m, "w"), arrived=_bool(m, "a"))
-        except KeyError as exc:
-            raise PacketError(f"packet field {exc.args[0]!r} missing") from None
+            return _packet(msgspec.convert(m, _Wire))
+        except msgspec.ValidationError as exc:
+            raise _explain(m.get("v"), exc) from None
+        except RecursionError:
+            raise PacketError("packet nested too deeply") from None
 
 
 def encode_packet(p: Packet) -> bytes:
@@ -67,49 +72,85 @@ def encode_packet(p: Packet) -> bytes:
 
 def decode_packet(data: bytes) -> Packet:
     """Decode wire bytes; raises PacketError on anything that is not a valid packet."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise PacketError(f"packet is not bytes but {type(data).__name__}")
+    if len(data) > MAX_PACKET_BYTES:
+        raise PacketError(f"oversized packet: {len(data)} bytes, the limit is {MAX_PACKET_BYTES}")
     try:
-        m = msgpack.unpackb(data, raw=False, strict_map_key=False)
-    except Exception as exc:  # msgpack raises several unrelated types on garbage
+        return _packet(_DECODER.decode(data))
+    except msgspec.ValidationError as exc:
+        err = exc
+    except (msgspec.DecodeError, ValueError, RecursionError) as exc:
         raise PacketError(f"not msgpack: {exc}") from None
-    return Packet.from_wire(m)
+    try:
+        v = _HEAD.decode(data).v
+    except msgspec.ValidationError:
+        raise PacketError("packet is not a map") from None
+    except (msgspec.DecodeError, ValueError, RecursionError) as exc:
+        raise PacketError(f"not a packet: {exc}") from None
+    raise _explain(v, err)
+
+
+class _Wire(msgspec.Struct, gc=False):
+    """The wire map of :meth:`Packet.to_wire`, typed (cells flat, heading 0..3)."""
+
+    v: int
+    s: int
+    k: int
+    q: int
+    c: tuple[int, int]
+    h: Annotated[int, msgspec.Meta(ge=0, le=3)]
+    n: tuple[int, int]
+    b: tuple[int, ...]
+    t: tuple[int, ...]
+    w: bool
+    a: bool
+
+
+class _Head(msgspec.Struct):
+    """Only the version of a map (to explain a rejection)."""
+
+    v: Any = None
+
+
+def _no_ext(code: int, data: memoryview) -> Any:
+    raise ValueError(f"msgpack extension type {code} is not allowed")
+
+
+_DECODER = msgspec.msgpack.Decoder(_Wire, ext_hook=_no_ext)
+_HEAD = msgspec.msgpack.Decoder(_Head, ext_hook=_no_ext)
+
+
+def _packet(w: _Wire) -> Packet:
+    if w.v != SCHEMA_VERSION:
+        raise PacketError(f"packet schema version {w.v!r}, expected {SCHEMA_VERSION}")
+    b, t = w.b, w.t
+    if len(b) % 2 or len(t) % 2:
+        raise PacketError(f"packet field {'b' if len(b) % 2 else 't'!r} is not a flat list of cells")
+    return Packet(w.s, w.k, w.q, w.c, w.h, w.n, tuple(zip(b[0::2], b[1::2])),
+                  tuple(zip(t[0::2], t[1::2])), w.w, w.a)
+
+
+_AT = re.compile(r"^(.*) - at `\$\.([a-z])")
+_MISSING_FIELD = re.compile(r"^Object missing required field `(.*)`")
+
+
+def _explain(v: object, exc: msgspec.ValidationError) -> PacketError:
+    """Why a map is not a packet: its version, a missing field or the field of the wrong type."""
+    if v != SCHEMA_VERSION or isinstance(v, bool):
+        return PacketError(f"packet schema version {v!r}, expected {SCHEMA_VERSION}")
+    text = str(exc)
+    m = _MISSING_FIELD.match(text)
+    if m:
+        return PacketError(f"packet field {m.group(1)!r} missing")
+    m = _AT.match(text)
+    if m:
+        return PacketError(f"packet field {m.group(2)!r}: {text}")
+    return PacketError(f"packet: {text}")
 
 
 def _flat(cells: Iterable[Cell]) -> list[int]:
     return [v for c in cells for v in c]
-
-
-def _int(m: dict, k: str) -> int:
-    v = m[k]
-    if not isinstance(v, int) or isinstance(v, bool):
-        raise PacketError(f"packet field {k!r} is not an integer")
-    return v
-
-
-def _heading(m: dict) -> int:
-    h = _int(m, "h")
-    if not 0 <= h <= 3:
-        raise PacketError(f"packet field 'h' is not a heading 0..3: {h}")
-    return h
-
-
-def _bool(m: dict, k: str) -> bool:
-    v = m[k]
-    if not isinstance(v, bool):
-        raise PacketError(f"packet field {k!r} is not a boolean")
-    return v
-
-
-def _cell(v: object, k: str) -> Cell:
-    if not (isinstance(v, list) and len(v) == 2 and all(isinstance(i, int) and not isinstance(i, bool) for i in v)):
-        raise PacketError(f"packet field {k!r} is not a cell [x, y]")
-    return (v[0], v[1])
-
-
-def _cells(v: object, k: str) -> tuple[Cell, ...]:
-    if not (isinstance(v, list) and len(v) % 2 == 0
-            and all(isinstance(i, int) and not isinstance(i, bool) for i in v)):
-        raise PacketError(f"packet field {k!r} is not a flat list of cells")
-    return tuple(zip(v[0::2], v[1::2]))
 
 
 @dataclass(frozen=True)

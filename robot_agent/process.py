@@ -35,11 +35,13 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
+import secrets
 import sys
 import time
 
 from fleet.wire.bus import (Bus, StopFlag, add_connection_args, die_with_parent, open_bus,
                              run_component, setup_logging)
+from fleet.wire.auth import NO_AUTH, Keyring
 from fleet.wire.errors import UserError
 from fleet.mission.options import add_scenario_args, scenario_from_args
 from fleet.mission.configs import robot_configs
@@ -59,15 +61,19 @@ class RobotProcess:
     """
 
     def __init__(self, bus: Bus, cfg: RobotConfig, start: State, seed: int, realtime: bool,
-                 stop: StopFlag) -> None:
+                 stop: StopFlag, keyring: Keyring = NO_AUTH, rejoin: bool = False) -> None:
         self.bus, self.stop = bus, stop
-        self.node = RobotNode(cfg, start, seed, realtime)
+        # a fresh random seq start: a restarted robot never reuses an earlier (tick, seq);
+        # a restarted controller asks to rejoin (docs/semantics.md 3b) with a random nonce
+        self.node = RobotNode(cfg, start, seed, realtime, keyring, secrets.randbits(40),
+                              secrets.randbits(48) if rejoin else None)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         for key in self.node.publications():
             bus.publisher(key)
         for key, source in self.node.subscriptions().items():
             bus.subscribe(key, lambda k, b, s=source: self.q.put(Received(s, b)))
         bus.announce()
+        self._emit(self.node.start())
 
     def run(self) -> int:
         """Feed events to the node until a stop message or a signal; then flush its summary."""
@@ -91,6 +97,9 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", type=int, required=True, help="robot id (1-based, as in the scenario)")
     p.add_argument("--realtime", action="store_true",
                    help="follow the world's wall-clock ticks instead of lock-step")
+    p.add_argument("--rejoin", action="store_true",
+                   help="a restarted controller: ask the world to rejoin the running fleet "
+                        "(docs/semantics.md 3b) and start with an empty memory")
     add_scenario_args(p)
     add_connection_args(p)
 
@@ -107,7 +116,8 @@ def run(args: argparse.Namespace) -> int:
     stop = StopFlag().install()
     bus = open_bus(args, f"robot-{args.id}")
     try:
-        return RobotProcess(bus, cfg, (spec.start, spec.heading), args.seed, args.realtime, stop).run()
+        return RobotProcess(bus, cfg, (spec.start, spec.heading), args.seed, args.realtime, stop,
+                            getattr(args, "keyring", NO_AUTH), args.rejoin).run()
     finally:
         bus.close()
 

@@ -15,6 +15,8 @@ from typing import Any
 
 from fleet.runtime.launch import FleetRun, fleet_argv, new_prefix, run_fleet  # noqa: F401 (re-exported for tests)
 from fleet.wire import keys, protocol
+from fleet.wire.auth import Guard, peek
+from fleet.wire.sansio import Out
 from robot_agent.packet import PacketError, decode_packet
 
 
@@ -63,6 +65,16 @@ def processes_mentioning(text: str) -> list[int]:
     return out
 
 
+def _cli_guard(prefix: str) -> Guard:
+    """The cli identity of the run under ``prefix`` as ``fleet netem set`` finds it."""
+    import time
+
+    from fleet.cli.cmd_netem import spec_for
+    from fleet.mission.spec import load_spec
+    spec = spec_for(prefix)
+    return Guard(load_spec(spec).keyring, seq0=time.time_ns()) if spec else Guard()
+
+
 @dataclass
 class Tap:
     """A Zenoh client on ``prefix`` that keeps every decoded message (``(rel_key, msg)``)."""
@@ -70,13 +82,14 @@ class Tap:
     endpoint: str
     prefix: str
     messages: list[tuple[str, Any]] = field(default_factory=list)
+    credentials: str | None = None  # a locked-down run: e.g. the ``cli`` identity of fleet certs
 
     def __post_init__(self) -> None:
         import zenoh
 
         from fleet.wire.zconfig import make_config
         self.cond = threading.Condition()
-        conf = make_config("client", [self.endpoint])
+        conf = make_config("client", [self.endpoint], credentials=self.credentials)
         conf.insert_json5("connect/timeout_ms", "20000")  # the router may still be starting
         self.session = zenoh.open(conf)
         n = len(self.prefix) + 1
@@ -94,6 +107,7 @@ class Tap:
             self.cond.notify_all()
 
     def _on(self, rel: str, data: bytes) -> None:
+        data = peek(data) or data  # an authenticated run: the sealed payload (a tap only looks)
         try:
             msg: Any = decode_packet(data) if rel.endswith("/packet") else protocol.decode(data)
         except (PacketError, protocol.MessageError):
@@ -118,10 +132,13 @@ class Tap:
     def netem_set(self, link: str = "", clear: bool = False, **spec: Any) -> protocol.NetemState:
         """What ``fleet netem set`` does: a NetemSet query; returns the relay's acknowledgement."""
         msg = protocol.NetemSet(link, spec, clear)
+        guard = _cli_guard(self.prefix)  # an authenticated run: sealed as the cli identity
+        payload = guard.seal([Out(keys.NETEM_SET, protocol.encode(msg))], 0)[0].payload
         for reply in self.session.get(keys.full(self.prefix, keys.NETEM_SET),
-                                      payload=protocol.encode(msg), timeout=5.0):
+                                      payload=payload, timeout=5.0):
             if reply.ok is not None:
-                return protocol.decode(reply.ok.payload.to_bytes())
+                data = reply.ok.payload.to_bytes()
+                return protocol.decode(peek(data) or data)
             raise RuntimeError(reply.err.payload.to_bytes().decode())
         raise RuntimeError("no relay answered")
 

@@ -33,9 +33,10 @@ from fleet.mission.scenario import Scenario
 from fleet.safety.ledger import Ledger
 from fleet.safety.monitor import Violation, check_tick
 from fleet.wire import keys, protocol
-from fleet.wire.sansio import ERROR, WARNING, LogLine, Out, Received, Shutdown, Wake
+from fleet.wire.auth import NO_AUTH, Guard, Keyring, merge_tallies, owners
+from fleet.wire.sansio import ERROR, INFO, WARNING, LogLine, Out, Received, Rejections, Shutdown, Wake
 from netem.settings import deterministic
-from robot_agent.abstraction import Input, State
+from robot_agent.abstraction import Input, State, intended
 from robot_agent.memory import REACH, STRICT
 from robot_agent.packet import Packet, PacketError, decode_packet
 from robot_agent.step import ALPHA, BETA
@@ -55,6 +56,13 @@ class Source(enum.Enum):
     PACKET = "packet"
     NETEM = "netem"
     CONTROL = "control"
+    REJOIN = "rejoin"
+    REJECTED = "rejected"  # a robot's or the relay's authentication tally (protocol.Rejected)
+    TICK_PERIOD = "tick period"  # realtime: a new tick period, installed at the next tick boundary
+
+
+ROBOT_SOURCES = (Source.COMMAND, Source.DECISION, Source.DIGEST, Source.REJOIN)  # on robot/I/*
+OTHERS_ARRIVED = "others arrived"  # the end: every robot arrived but the halted ones
 
 
 class WorldPhase(enum.Enum):
@@ -92,6 +100,28 @@ class WorldClock:
     max_ticks: int = 100
     ready_timeout: float = 60.0
     stall_timeout: float | None = 60.0
+    command_timeout: float | None = None  # lock-step: a tick goes on without commands this late
+    halt_after: int = 3                    # H: a robot whose commands missed H ticks in a row halts
+    comeback_s: float = GONE_GRACE_S       # how long a vanished relay (or router) may take to return
+    rejoin_wait: float = 0.0               # every other robot arrived: how long halted ones may
+                                           # take to rejoin before the run ends
+
+
+def component_robot(name: str) -> int | None:
+    """The robot id of a component name (``robot-3`` -> 3), None for another component."""
+    kind, _, num = name.partition("-")
+    return int(num) if kind == "robot" and num.isdigit() else None
+
+
+def robot_of(key: str) -> int | None:
+    """The robot id a relative key names (``robot/3/cmd`` -> 3), None when it names none."""
+    parts = key.split("/")
+    if len(parts) != 3 or parts[0] != "robot":
+        return None
+    try:
+        return int(parts[1])
+    except ValueError:
+        return None
 
 
 def sensed_states(sc: Scenario, report: WorldTickReport) -> dict[int, State]:
@@ -126,8 +156,13 @@ class WorldNode:
     """The world's decisions: when a tick starts and ends, what it did, and when the run ends."""
 
     def __init__(self, sc: Scenario, shield: str, world: World, kind: str, seed: int,
-                 clock: WorldClock, wait_for: Iterable[str] = (), completeness: str = REACH) -> None:
+                 clock: WorldClock, wait_for: Iterable[str] = (), completeness: str = REACH,
+                 keyring: Keyring = NO_AUTH) -> None:
         self.sc, self.shield, self.world, self.kind, self.clock = sc, shield, world, kind, clock
+        # sealed messages out; only authentic, fresh messages of their key's owner in: a Command
+        # is executed only if robot I sealed it for robot/I/cmd (fleet.wire.auth)
+        self.guard = Guard(keyring)
+        self.tallies: dict[str, protocol.Rejected] = {}  # the others' authentication tallies
         self.realtime, self.tick_s = clock.realtime, clock.tick_s
         self.completeness = completeness
         self.roster = sc.roster
@@ -142,9 +177,13 @@ class WorldNode:
         self._init_result(seed)
         self.summary: dict | None = None
         self._log: list[LogLine] = []
+        self.bad = Rejections("world", self._say)  # messages dropped or malformed, per reason
 
     def _init_bookkeeping(self) -> None:
         sc = self.sc
+        self.paused = False  # Control(pause|resume): no new tick starts while paused
+        self.staged_tick_s: float | None = None    # realtime: a TickPeriod for the next tick boundary
+        self.tick_periods: list[tuple[int, float]] = [(0, self.clock.tick_s)]  # (from tick, period)
         self.alive: set[str] = set()
         self.gone: dict[str, float] = {}  # required component -> when it vanished
         self.cmds: dict[int, dict[int, int]] = {}
@@ -159,8 +198,9 @@ class WorldNode:
         self.unresolved: list[protocol.Delivery] = []       # waiting for a packet's contents
         self.arrivals: dict[int, dict[int, list[Packet]]] = {}  # tick -> receiver -> copies
         self.ledger_next = 0                                # the next tick the ledger begins
-        self.halted: dict[int, int] = {}                    # robot -> k_h (halting: a later issue)
+        self.halted: dict[int, int] = {}                    # robot -> k_h (docs/semantics.md 3b)
         self.rejoined: dict[int, tuple[tuple[int, int, tuple[int, int]], ...]] = {}  # tick -> rows
+        self._init_halting()
         self.settings: dict | None = None
         self.det = False
         self.seen: set[tuple[int, ...]] = set()
@@ -175,6 +215,7 @@ class WorldNode:
                                       arrival_tick={i: None for i in self.roster},
                                       paths={r.robot_id: [r.start] for r in sc.robots})
         res.arrived = [False] * len(self.roster)
+        res.halted = self.halted  # one dict: the summary's and end_verdict's halted robots
         self.states: dict[int, State] = {r.robot_id: (r.start, r.heading) for r in sc.robots}
         self.still = {i: 0 for i in self.roster}
         self.recent: dict[int, list[protocol.Decision]] = {i: [] for i in self.roster}
@@ -190,12 +231,16 @@ class WorldNode:
         if self.shield == ALPHA:
             subs[keys.DIGEST] = Source.DIGEST
         subs.update({keys.DELIVERY: Source.DELIVERY, keys.PACKET: Source.PACKET,
-                     keys.NETEM_STATE: Source.NETEM, keys.CONTROL: Source.CONTROL})
+                     keys.NETEM_STATE: Source.NETEM, keys.CONTROL: Source.CONTROL,
+                     keys.REJOIN: Source.REJOIN, keys.TICK_PERIOD_SET: Source.TICK_PERIOD})
+        if self.guard.enabled:
+            subs.update({keys.ROBOT_REJECTED: Source.REJECTED, keys.RELAY_REJECTED: Source.REJECTED})
         return subs
 
     def publications(self) -> list[str]:
         """The keys this node may put on (declared up front by the driver)."""
-        return [keys.POSES, keys.TICK, keys.EVENT, keys.STATUS, keys.SUMMARY, keys.CONTROL]
+        return [keys.POSES, keys.TICK, keys.EVENT, keys.STATUS, keys.SUMMARY, keys.CONTROL,
+                keys.MISSED, keys.TICK_PERIOD]
 
     def take_log(self) -> list[LogLine]:
         """The log lines decided since the last call (the driver writes them)."""
@@ -208,7 +253,7 @@ class WorldNode:
             return None
         due = self._phase_deadline()
         if self.gone and not self.stopped:
-            grace = min(self.gone.values()) + GONE_GRACE_S
+            grace = min(self.gone.values()) + self.clock.comeback_s
             due = grace if due is None else min(due, grace)
         return due
 
@@ -217,19 +262,79 @@ class WorldNode:
         if self.phase is WorldPhase.WAITING_FOR_COMPONENTS:
             return self.t0 + self.clock.ready_timeout
         if self.phase is WorldPhase.WAITING_FOR_CLOCK:
-            return self.t_tick + self.tick_s
+            return None if self.paused else self.t_tick + self.tick_s
         if self.phase is WorldPhase.COLLECTING_COMMANDS and self.realtime:
             return self.t_tick + CMD_FRACTION * self.tick_s
+        due = self._wait_deadline()
         if self.clock.stall_timeout is None:
-            return None
-        return self.last_progress + self.clock.stall_timeout
+            return due
+        stall = self.last_progress + self.clock.stall_timeout
+        return stall if due is None else min(due, stall)
+
+    def _wait_deadline(self) -> float | None:
+        """Lock-step: the command deadline, or the end of the wait for halted robots to rejoin."""
+        if self.phase is WorldPhase.COLLECTING_COMMANDS and self.clock.command_timeout is not None:
+            return self.t_tick + self.clock.command_timeout
+        if self.phase is WorldPhase.WAITING_FOR_DELIVERY and self.parked_since is not None:
+            return self.parked_since + self.clock.rejoin_wait
+        if self.phase is WorldPhase.WAITING_FOR_DELIVERY and self.recorder_gone is not None:
+            return self.recorder_gone + self.clock.comeback_s
+        return None
 
     # -- events -------------------------------------------------------------------------------
     def handle(self, event: Event, now: float) -> list[Out]:
         """Take one event at monotonic time ``now``; return the messages to put, in order.
 
-        The first event's ``now`` is the start of the run (the ready timeout counts from it).
+        The first event's ``now`` is the start of the run (the ready timeout counts from it).  A
+        received message first passes the guard; a dropped one is only counted (it is no progress).
+        What goes out is sealed.
         """
+        g = self.guard
+        if not g.enabled:
+            return self._handle(event, now)
+        if isinstance(event, Received):
+            payload = g.open(event.key, event.payload)
+            if payload is None or self.phase is WorldPhase.FINISHED:
+                return []
+            if event.source is Source.REJECTED:
+                self._on_tally(event.key, payload)
+                return []
+            if event.source is Source.PACKET and not self._names_its_key(event.key, payload):
+                return []
+            event = Received(event.source, payload, event.key)
+        return g.seal(self._handle(event, now), self.k)
+
+    def _names_its_key(self, key: str, payload: bytes) -> bool:
+        """An authentic packet must name the robot of its key (else counted ``wrong-sender``)."""
+        try:
+            named = decode_packet(payload).sender
+        except PacketError:
+            return True  # authentic but malformed: handled as before
+        if f"robot-{named}" in owners(key):
+            return True
+        self.guard.gate.count("wrong-sender")
+        return False
+
+    def _on_tally(self, key: str, payload: bytes) -> None:
+        """Keep the newest tally of the robot or relay whose key it came on."""
+        try:
+            msg = protocol.decode(payload)
+        except protocol.MessageError:
+            return
+        if isinstance(msg, protocol.Rejected):
+            self.tallies[next(iter(owners(key)))] = msg
+
+    def _auth_summary(self) -> dict:
+        """Every component's rejections per reason (its newest tally), and their total."""
+        if not self.guard.enabled:
+            return {"auth": {"scheme": "none"}}
+        per = {"world": self.guard.gate.tally()}
+        per.update({n: dict(t.counts) for n, t in sorted(self.tallies.items())})
+        dups = sum(t.duplicates for t in self.tallies.values())
+        return {"auth": {"scheme": self.guard.ring.scheme, "rejected": per,
+                         "rejected_total": merge_tallies(per.values()), "duplicates": dups}}
+
+    def _handle(self, event: Event, now: float) -> list[Out]:
         if self.phase is WorldPhase.FINISHED:
             return []
         if self.t0 is None:
@@ -240,36 +345,52 @@ class WorldNode:
             self._on_alive(event, now)
         elif isinstance(event, Received):
             self.last_progress = now
-            self._on(event)
+            self._on(event, now)
+        self.bad.flush(now, force=isinstance(event, Shutdown))
         return self._advance(now)
 
     def _say(self, level: int, text: str) -> None:
         self._log.append(LogLine(level, text))
 
     def _on_alive(self, ev: Alive, now: float) -> None:
+        """A token came or went: a robot's loss halts it (3b); the relay's may abort the run."""
         self.last_progress = now
         if ev.up:
             self.alive.add(ev.name)
+            if self.gone.pop(ev.name, None) is not None and ev.name == "relay":
+                self._extra += self._republish()  # a restarted relay resyncs on what it hears
             return
         self.alive.discard(ev.name)
         started = self.phase is not WorldPhase.WAITING_FOR_COMPONENTS
-        if ev.name in self.required and started and not self.end and ev.name not in self.gone:
+        if not started or self.end or self.stopped:
+            return
+        j = component_robot(ev.name)
+        if j in self.states:
+            self._robot_gone(j)
+        elif ev.name == keys.RECORDER and ev.name in self.required:
+            self.recorder_gone = now  # not fatal: the run goes on (docs/reliability.md)
+        elif ev.name in self.required and ev.name != keys.RECORDER and ev.name not in self.gone:
             self.gone[ev.name] = now  # a stop message may be just behind it
 
-    def _on(self, ev: Received) -> None:
+    def _on(self, ev: Received, now: float) -> None:
         """Record what one message says."""
         if ev.source is Source.PACKET:
             n = len("robot/")
-            self._on_packet(ev.key[n:ev.key.find("/", n)], ev.payload)
+            self._on_packet(ev.key[n:ev.key.find("/", n)], ev.payload, now)
             return
         try:
             msg = protocol.decode(ev.payload)
         except protocol.MessageError as exc:
-            self._say(WARNING, f"world: undecodable {ev.source.value} message: {exc}")
+            self.bad.reject(f"undecodable {ev.source.value}",
+                            f"undecodable {ev.source.value} message: {exc}", now)
             return
         src = ev.source
+        if src in ROBOT_SOURCES and not self._from_named(src, ev.key, msg, now):
+            return
         if src is Source.COMMAND and isinstance(msg, protocol.Command):
             self.cmds.setdefault(msg.tick, {})[msg.robot] = msg.input
+            if msg.tick < self.k:  # late, but alive: only H silent ticks in a row halt a robot
+                self.misses[msg.robot] = 0
         elif src is Source.DECISION and isinstance(msg, protocol.Decision):
             self.decisions.setdefault(msg.tick, {})[msg.robot] = msg
             if msg.robot in self.recent:
@@ -277,23 +398,37 @@ class WorldNode:
         elif src is Source.DIGEST and isinstance(msg, protocol.Digest):
             self.digests.setdefault(msg.tick, {})[msg.robot] = msg.digest
         elif src is Source.DELIVERY and isinstance(msg, protocol.Delivery):
+            if msg.tick in self.delivered or any(d.tick == msg.tick for d in self.unresolved):
+                return  # a restarted relay may close a tick its predecessor closed
             self.unresolved.append(msg)
             self._resolve()
         elif src is Source.NETEM and isinstance(msg, protocol.NetemState):
             self._on_netem(msg)
-        elif src is Source.CONTROL and isinstance(msg, protocol.Control) and msg.command == "stop":
-            self.stopped = self.stopped or "stopped"
+        elif src is Source.CONTROL and isinstance(msg, protocol.Control):
+            if msg.command == "stop":
+                self.stopped = self.stopped or "stopped"
+            elif msg.command in ("pause", "resume"):  # fleet run --foxglove: run/paused
+                self.paused = msg.command == "pause"
+        elif src is Source.REJOIN and isinstance(msg, protocol.Rejoin):
+            self._on_rejoin(msg)
+        elif src is Source.TICK_PERIOD and isinstance(msg, protocol.TickPeriod):
+            self._on_tick_period(msg, now)
+        else:
+            self.bad.reject(f"unexpected on {src.value}",
+                            f"unexpected {type(msg).__name__} on {src.value}: dropped", now)
 
-    def _on_packet(self, who: str, data: bytes) -> None:
+    def _on_packet(self, who: str, data: bytes, now: float) -> None:
         """A robot's step-5 packet: its contents, for the ledger (the relay reports its fates)."""
         try:
             sender = int(who)
         except ValueError:
+            self.bad.reject("non-numeric robot key", f"packet from a non-numeric robot key {who[:40]!r}", now)
             return
         try:
             p = decode_packet(data)
-        except PacketError:
+        except PacketError as exc:
             self.malformed.add(sender)  # its copies carry nothing any robot can use
+            self.bad.reject("malformed packet", f"malformed packet from robot {sender}: {exc}", now)
             return
         if p.tick in self.delivered:
             return  # realtime: it missed its tick at the relay, which reported it missing
@@ -377,7 +512,7 @@ class WorldNode:
         """Stop requested, or a required component gone for GONE_GRACE_S without a stop message."""
         if self.gone and not self.stopped:
             name, t = min(self.gone.items(), key=lambda kv: kv[1])
-            if now - t >= GONE_GRACE_S:
+            if now - t >= self.clock.comeback_s:
                 self.stopped = f"aborted: {name} went away"
         return self.interrupted or bool(self.stopped)
 
@@ -400,23 +535,29 @@ class WorldNode:
         if not self._have_digests(k):
             return f"tick {k}: " + ", ".join(f"robot-{i} digest" for i in self.roster
                                              if i not in self.digests.get(k, {}))
-        need = [f"robot-{i} command" for i in self.roster if i not in self.cmds.get(k, {})]
-        need += [f"robot-{i} decision" for i in self.roster if i not in self.decisions.get(k, {})]
+        live = self.expected()
+        need = [f"robot-{i} command" for i in live if i not in self.cmds.get(k, {})]
+        need += [f"robot-{i} decision" for i in live if i not in self.decisions.get(k, {})]
         return f"tick {k}: " + (", ".join(need) or "nothing")
+
+    def expected(self) -> list[int]:
+        """The robots whose commands the current tick waits for: not halted, not gone."""
+        return [i for i in self.roster if i not in self.halted and i not in self.lost]
 
     def _have_digests(self, k: int) -> bool:
         if self.shield != ALPHA or k == 0 or self.realtime:
             return True
-        return len(self.digests.get(k, ())) == len(self.roster)
+        got = self.digests.get(k, {})
+        return all(i in got for i in self.expected())
 
     def _have_all(self, k: int) -> bool:
-        n = len(self.roster)
-        return len(self.cmds.get(k, ())) == n and len(self.decisions.get(k, ())) == n
+        cmds, decs = self.cmds.get(k, {}), self.decisions.get(k, {})
+        return all(i in cmds and i in decs for i in self.expected())
 
     # -- the phases ---------------------------------------------------------------------------
     def _advance(self, now: float) -> list[Out]:
         """Move through the phases as far as what is in allows (each step may enable the next)."""
-        out: list[Out] = []
+        out, self._extra = self._extra, []
         while self.phase is not WorldPhase.FINISHED:
             try:
                 step = self._step_phase(now)
@@ -437,13 +578,15 @@ class WorldNode:
         if phase is WorldPhase.COLLECTING_COMMANDS:
             return self._await_commands(now)
         if phase is WorldPhase.WAITING_FOR_DELIVERY:
-            if self.k - 1 in self.delivered and self._have_digests(self.k):
+            if self.k - 1 in self.delivered and self._have_digests(self.k) and not self.paused:
                 return self._next_tick(now)
+            if self.paused:
+                self.last_progress = now  # a paused run is not stalled
             return self._halt_or_stall(now)
         if phase is WorldPhase.WAITING_FOR_CLOCK:
             if self._is_halted(now):
                 return self._finish(now)
-            return self._next_tick(now) if now >= self.t_tick + self.tick_s else None
+            return self._next_tick(now) if now >= self.t_tick + self.tick_s and not self.paused else None
         # LAST_DELIVERY: let the last packets' fate be counted
         if self.k - 1 in self.delivered:
             return self._finish(now)
@@ -473,7 +616,9 @@ class WorldNode:
     def _await_commands(self, now: float) -> list[Out] | None:
         """Tick k's commands: all of them (lock-step) or those in before the deadline."""
         if not self.realtime:
-            if self._have_all(self.k):
+            timeout = self.clock.command_timeout
+            late = timeout is not None and now >= self.t_tick + timeout
+            if self._have_all(self.k) or (late and not self._is_halted(now)):
                 return self._end_tick(now)
             return self._halt_or_stall(now)
         if self._is_halted(now):
@@ -486,17 +631,53 @@ class WorldNode:
         """Tick k may start: unless ``fleet sim``'s cycle rule ends the run first."""
         if self._cycle(self.k):
             return self._finish(now)
+        if self._parked_wait(now) or self._recorder_wait(now):
+            return self._finish(now) if self._is_halted(now) else None
+        if self.end:  # the wait for halted robots to rejoin is over
+            return self._finish(now)
         return self._start_tick(now)
 
+    def _recorder_wait(self, now: float) -> bool:
+        """Lock-step: hold the next tick while a vanished recorder may still come back (restarts
+        on: ``comeback_s`` above the default), so only the tick in progress goes unrecorded."""
+        since = self.recorder_gone
+        if self.realtime or since is None or self.clock.comeback_s <= GONE_GRACE_S:
+            return False
+        if keys.RECORDER in self.alive:
+            self.recorder_gone = None
+            return False
+        return now - since < self.clock.comeback_s
+
     def _start_tick(self, now: float) -> list[Out]:
-        """``Tick(k)`` with the robots halted and rejoined in tick k (docs/semantics.md 3b; the
-        world halts no robot yet, so both are empty for now)."""
+        """``Tick(k)`` with the robots halted and rejoined in tick k (docs/semantics.md 3b)."""
         k = self.k
         self.t_tick = self.last_progress = now
         self.phase = WorldPhase.COLLECTING_COMMANDS
+        self._apply_news(k)
         halted = tuple(sorted(self.halted.items()))
         rejoined = tuple((j, kr, c[0], c[1]) for j, kr, c in self.rejoined.get(k, ()))
-        return [Out(keys.TICK, protocol.encode(protocol.Tick(k, self.sim_time, halted, rejoined)))]
+        self.last_tick = protocol.encode(protocol.Tick(k, self.sim_time, halted, rejoined))
+        return self._install_tick_period(k) + [Out(keys.TICK, self.last_tick)]
+
+    def _on_tick_period(self, msg: protocol.TickPeriod, now: float) -> None:
+        """A new realtime tick period (decoded, so finite and within bounds): staged for the next
+        tick boundary; a lock-step run has no period to change (counted and dropped)."""
+        if not self.realtime:
+            self.bad.reject("tick period in lock-step", "a TickPeriod for a lock-step run: dropped", now)
+            return
+        self.staged_tick_s = msg.tick_s
+
+    def _install_tick_period(self, k: int) -> list[Out]:
+        """At the start of tick k: the staged period is in force from k on (tick k lasts it), and
+        ``TickPeriod(k, s)`` says so to the relay (its late-packet deadline), the live view and the
+        recording."""
+        s, self.staged_tick_s = self.staged_tick_s, None
+        if s is None or s == self.tick_s:
+            return []
+        self.tick_s = s
+        self.tick_periods.append((k, s))
+        self._say(INFO, f"world: tick period {s:g} s from tick {k}")
+        return [Out(keys.TICK_PERIOD, protocol.encode(protocol.TickPeriod(k, s)))]
 
     def _end_tick(self, now: float) -> list[Out]:
         """Execute tick k; then the run ends, or the next tick is awaited."""
@@ -506,8 +687,10 @@ class WorldNode:
         k = self.result.ticks = self.k
         self._forget(k)
         self.last_progress = now
-        if self.result.all_arrived or k >= self.clock.max_ticks:
-            self.end = "arrived" if self.result.all_arrived else "max-ticks"
+        self._park(now)
+        if self.result.all_arrived or k >= self.clock.max_ticks or self._parked_over(now):
+            self.end = ("arrived" if self.result.all_arrived else "max-ticks"
+                        if k >= self.clock.max_ticks else OTHERS_ARRIVED)
             if self.realtime:
                 return out + self._finish(now)
             self.phase = WorldPhase.LAST_DELIVERY
@@ -522,7 +705,7 @@ class WorldNode:
 
     def _cycle(self, k: int) -> bool:
         """``fleet sim``'s rule: under deterministic settings a repeated joint state is a deadlock."""
-        if not (self.det and k > 0):
+        if not (self.det and k > 0) or self.halts:  # as fleet sim: no cycle proof with halts
             return False
         joint = tuple(self.digests[k][i] for i in self.roster)
         if joint in self.seen:
@@ -541,12 +724,16 @@ class WorldNode:
     def _execute(self, k: int) -> list[Out]:
         """Run tick k's commands in the world; publish the end poses, the violations, the status."""
         cmds, decs = self.cmds.get(k, {}), self.decisions.get(k, {})
-        commands = {i: Input(cmds[i]) for i in self.roster if i in cmds and i in decs}
+        out = self._count_misses(k, cmds, decs)
+        commands = {}
+        for i in self.roster:
+            if i in cmds and i in decs and i not in self.halted and i not in self.rejoined_now:
+                commands[i] = self._admit(k, i, cmds[i], out)
         report = self.world.execute(commands)
         self.sim_time = report.sim_time_s
         before = {i: s[0] for i, s in self.states.items()}
         after_states = sensed_states(self.sc, report)
-        out = [Out(keys.POSES, protocol.encode(self._poses_msg(k + 1, report.poses, after_states)))]
+        out.append(Out(keys.POSES, protocol.encode(self._poses_msg(k + 1, report.poses, after_states))))
         after = {i: s[0] for i, s in after_states.items()}
         last = self._last_decisions(k)  # each robot's latest step before tick k
         announced = {i: (last[i].next_cell if i in last else None) for i in self.roster}
@@ -598,6 +785,159 @@ class WorldNode:
                 out[i] = before[-1]
         return out
 
+    # -- the motor side defends itself (docs/semantics.md 3b, docs/reliability.md) -------------
+    def _init_halting(self) -> None:
+        self.lost: set[int] = set()              # robots whose token is gone, not yet halted
+        self.misses: dict[int, int] = {i: 0 for i in self.roster}  # commands missed in a row
+        self.to_halt: dict[int, str] = {}        # robot -> why: halted when the next tick starts
+        self.rejoin_req: dict[int, int] = {}     # robot -> nonce of its pending rejoin request
+        self.granted: set[tuple[int, int]] = set()  # (robot, nonce) of every rejoin granted
+        self.rejoined_now: set[int] = set()      # rejoined in the current tick: not executed yet
+        self.halts: list[tuple[int, int, str]] = []  # (robot, k_h, why), in order
+        self.rejoins: list[tuple[int, int]] = []     # (robot, k_r), in order
+        self.refusals = Rejections("world", self._say)  # commands refused, per reason
+        self.parked_since: float | None = None   # since when only halted robots are not home
+        self.last_tick: bytes | None = None      # the last Tick out: a restarted relay resyncs
+        self.recorder_gone: float | None = None  # when the recorder's token vanished
+        self._extra: list[Out] = []              # what an event decided outside a phase step
+
+    def _from_named(self, src: Source, key: str, msg: object, now: float) -> bool:
+        """Whether a robot's message comes from the robot its key names (else counted, dropped)."""
+        robot, j = getattr(msg, "robot", None), robot_of(key)
+        if j is None or robot != j:
+            self.refusals.reject("wrong robot", f"{type(msg).__name__} of robot {robot!r} on "
+                                                f"{key[:40] or 'no key'!r}: dropped", now)
+            return False
+        if j not in self.states:
+            self.refusals.reject("unknown robot", f"{src.value} of unknown robot {j}: dropped", now)
+            return False
+        return True
+
+    def _admit(self, k: int, i: int, value: int, out: list[Out]) -> Input:
+        """What the world carries out of robot i's command: the input, unless it is unknown or
+        would leave the map or enter an obstacle; then the robot stays (an Event says so)."""
+        cell = self.states[i][0]
+        try:
+            u = Input(value)
+        except ValueError:
+            return self._refuse(k, i, "unknown input", f"{value!r}", (cell,), out)
+        target = intended(self.states[i], u)[0]
+        if target == cell or self.sc.grid.is_free(target):
+            return u
+        why = "into an obstacle" if self.sc.grid.in_bounds(target) else "off the map"
+        return self._refuse(k, i, why, f"{u.name} from {cell} to {target}", (cell, target), out)
+
+    def _refuse(self, k: int, i: int, why: str, what: str, cells: tuple, out: list[Out]) -> Input:
+        self.refusals.reject(why, f"tick {k}: robot {i}'s command {what} refused: {why}",
+                             self.last_progress)
+        out.append(Out(keys.EVENT, protocol.encode(protocol.Event(
+            k, f"command refused: {why}", (i,), cells, what))))
+        return Input.STAY
+
+    def _count_misses(self, k: int, cmds: dict, decs: dict) -> list[Out]:
+        """Tick k's missed commands: H in a row halt the robot at k + 1 (3b); the relay is told
+        not to wait for the packets of robots that missed the tick or are gone (``Missed``)."""
+        missed = []
+        for i in self.roster:
+            if i in self.halted:
+                if i in cmds:
+                    self.refusals.reject("halted robot", f"tick {k}: command of halted robot {i} "
+                                                         "ignored", self.last_progress, INFO)
+                continue
+            if i in cmds and i in decs:
+                self.misses[i] = 0
+                if i in self.lost:
+                    missed.append(i)  # executed, but no packet will come
+                continue
+            missed.append(i)
+            self.misses[i] += 1
+            if self.misses[i] >= self.clock.halt_after:
+                self.to_halt.setdefault(i, f"{self.misses[i]} commands missed in a row")
+        if not missed or self.realtime:  # realtime: the relay closes a tick at the next Tick
+            return []
+        return [Out(keys.MISSED, protocol.encode(protocol.Missed(k, tuple(missed))))]
+
+    def _robot_gone(self, j: int, why: str = "liveliness token gone") -> None:
+        """Robot j's controller is gone: not waited for, halted when the next tick starts."""
+        if j in self.halted or j in self.lost:
+            return
+        self.lost.add(j)
+        self.to_halt.setdefault(j, why)
+        if self.phase in (WorldPhase.WAITING_FOR_DELIVERY, WorldPhase.LAST_DELIVERY) \
+                and self.k - 1 not in self.delivered:  # lock-step: tick k-1's packet will not come
+            self._extra.append(Out(keys.MISSED, protocol.encode(protocol.Missed(self.k - 1, (j,)))))
+
+    def _on_rejoin(self, msg: protocol.Rejoin) -> None:
+        """A restarted (or reconnected) controller asks to rejoin; granted when a tick starts."""
+        j = msg.robot
+        if (j, msg.nonce) in self.granted or self.end or self.stopped:
+            return
+        self.rejoin_req[j] = msg.nonce
+        if j not in self.halted:
+            self._robot_gone(j, "restarted")  # the controller that was to command is gone
+
+    def _apply_news(self, k: int) -> None:
+        """Tick k's news (3b): the robots to halt from k on, then the rejoin requests granted."""
+        for j, why in sorted(self.to_halt.items()):
+            if j not in self.halted:
+                self.halted[j] = k
+                self.halts.append((j, k, why))
+                self._say(WARNING, f"world: robot {j} halted at tick {k}: {why}")
+        self.to_halt.clear()
+        rows = []
+        for j, nonce in sorted(self.rejoin_req.items()):
+            self.granted.add((j, nonce))
+            self.halted.pop(j, None)
+            self.lost.discard(j)
+            self.misses[j] = 0
+            rows.append((j, k, self.states[j][0]))
+            self.rejoins.append((j, k))
+            self._say(WARNING, f"world: robot {j} rejoined at tick {k} in cell {self.states[j][0]}")
+        self.rejoin_req.clear()
+        self.rejoined_now = {j for j, _, _ in rows}
+        if rows:
+            self.rejoined[k] = tuple(rows)
+
+    def _parked(self) -> bool:
+        """Every robot that is not halted (or about to be) has arrived, and some robot is."""
+        down = set(self.halted) | set(self.to_halt) | self.lost
+        return bool(down) and all(a or i in down for i, a in zip(self.roster, self.result.arrived))
+
+    def _park(self, now: float) -> None:
+        if not self._parked():
+            self.parked_since = None
+        elif self.parked_since is None:
+            self.parked_since = now
+
+    def _parked_over(self, now: float) -> bool:
+        """Only halted robots are not home, and none rejoined within ``rejoin_wait``."""
+        return (self.parked_since is not None and not self.rejoin_req
+                and now - self.parked_since >= self.clock.rejoin_wait)
+
+    def _parked_wait(self, now: float) -> bool:
+        """Lock-step: hold the next tick while a halted robot may still rejoin (True: wait)."""
+        if self.realtime or self.parked_since is None or self.rejoin_req:
+            return False
+        if self._parked_over(now):
+            self.end = OTHERS_ARRIVED
+            return False
+        return True
+
+    def _republish(self) -> list[Out]:
+        """For a restarted relay: the tick in progress and, when its delivery is awaited, the
+        word that none of its packets will come (the relay's predecessor took them)."""
+        if self.last_tick is None or self.phase is WorldPhase.FINISHED:
+            return []
+        out = [Out(keys.TICK, self.last_tick)]
+        if self.phase in (WorldPhase.WAITING_FOR_DELIVERY, WorldPhase.LAST_DELIVERY) \
+                and self.k - 1 not in self.delivered:
+            out.append(Out(keys.MISSED, protocol.encode(protocol.Missed(self.k - 1, self.roster, "lost"))))
+        return out
+
+    def _halting_summary(self) -> dict:
+        return {"halts": [list(h) for h in self.halts], "rejoins": [list(r) for r in self.rejoins],
+                "refused": dict(sorted(self.refusals.counts.items()))}
+
     # -- the end ------------------------------------------------------------------------------
     def _finish(self, now: float) -> list[Out]:
         """The end-of-run verdict and the summary; then ``Summary`` and ``Control(stop)``."""
@@ -612,7 +952,8 @@ class WorldNode:
         s = res.summary()
         s.update({
             "min_distance_m": self.min_distance if math.isfinite(self.min_distance) else None,
-            "world": self.kind, "realtime": self.realtime, "tick_s": self.tick_s,
+            "world": self.kind, "realtime": self.realtime, "tick_s": self.clock.tick_s,
+            "tick_periods": [list(p) for p in self.tick_periods],
             "end": self.end or "stopped", "cycle": res.cycle, "packets_withheld": self.withheld,
             "paths": {str(i): [list(c) for c in p] for i, p in res.paths.items()},
             "final": {str(i): {"cell": list(self.states[i][0]), "heading": self.states[i][1],
@@ -625,6 +966,8 @@ class WorldNode:
                 "median": round(1e3 * statistics.median(self.latency), 3) if self.latency else None,
                 "p99": round(1e3 * percentile(self.latency, 0.99), 3) if self.latency else None},
         })
+        s.update(self._halting_summary())
+        s.update(self._auth_summary())
         self.summary = s
         return [Out(keys.SUMMARY, protocol.encode(protocol.Summary(s))),
                 Out(keys.CONTROL, protocol.encode(protocol.Control("stop")))]

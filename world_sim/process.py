@@ -42,16 +42,18 @@ from fleet.mission.results import default_max_ticks, exit_status, print_summary
 from fleet.mission.scenario import Scenario
 from fleet.wire.bus import (Bus, StopFlag, add_connection_args, die_with_parent, open_bus,
                              run_component, setup_logging)
+from fleet.wire.auth import NO_AUTH, Keyring
 from fleet.wire.errors import UserError
 from robot_agent.memory import REACH
 from world_sim.model import World, make_world
-from world_sim.node import (Alive, LogLine, Out, Received, RunAborted, Shutdown, Wake,
-                            WorldClock, WorldNode, WorldPhase)
+from world_sim.node import (GONE_GRACE_S, Alive, LogLine, Out, Received, RunAborted, Shutdown,
+                            Wake, WorldClock, WorldNode, WorldPhase)
 
 __all__ = ["RunAborted", "WorldProcess", "add_args", "build_parser", "main", "run"]
 
 log = logging.getLogger("world")
 POLL_S = 0.2  # how often a waiting loop looks at the stop flag
+COMMAND_TIMEOUT_S = 2.0  # lock-step: a frozen robot costs H ticks of this long, then is halted
 WAKE = Wake()
 
 
@@ -66,10 +68,13 @@ class WorldProcess:
     def __init__(self, bus: Bus, sc: Scenario, shield: str, world: World, kind: str, seed: int,
                  realtime: bool, tick_s: float, max_ticks: int, wait_for: tuple[str, ...],
                  stop: StopFlag, ready_timeout: float, stall_timeout: float,
-                 completeness: str = REACH) -> None:
+                 completeness: str = REACH, keyring: Keyring = NO_AUTH,
+                 halting: dict | None = None) -> None:
+        """``halting``: the :class:`WorldClock` fields of docs/reliability.md (command timeout,
+        H, the relay's comeback, the wait for rejoins)."""
         self.bus, self.stop = bus, stop
-        clock = WorldClock(realtime, tick_s, max_ticks, ready_timeout, stall_timeout)
-        self.node = WorldNode(sc, shield, world, kind, seed, clock, wait_for, completeness)
+        clock = WorldClock(realtime, tick_s, max_ticks, ready_timeout, stall_timeout, **(halting or {}))
+        self.node = WorldNode(sc, shield, world, kind, seed, clock, wait_for, completeness, keyring=keyring)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         for key in self.node.publications():
             bus.publisher(key)
@@ -140,6 +145,18 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stall-timeout", type=float, default=60.0, metavar="S",
                    help="lock-step: abort when a tick makes no progress for this long")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    h = p.add_argument_group("faults (docs/reliability.md)")
+    h.add_argument("--command-timeout", type=float, default=COMMAND_TIMEOUT_S, metavar="S",
+                   help="lock-step: a tick goes on without the commands not in after this long "
+                        f"(default {COMMAND_TIMEOUT_S:g} s; 0: wait for every command)")
+    h.add_argument("--halt-after", type=int, default=3, metavar="H",
+                   help="halt a robot whose commands missed H ticks in a row (default 3)")
+    h.add_argument("--comeback-s", type=float, default=GONE_GRACE_S, metavar="S",
+                   help="how long a vanished relay may take to come back before the run aborts "
+                        f"(default {GONE_GRACE_S:g} s; fleet run --restart raises it)")
+    h.add_argument("--rejoin-wait", type=float, default=0.0, metavar="S",
+                   help="when only halted robots are not home, how long to wait for them to "
+                        "rejoin before the run ends (default 0)")
     add_scenario_args(p)
     add_connection_args(p)
 
@@ -161,7 +178,8 @@ def run(args: argparse.Namespace) -> int:
         try:
             proc = WorldProcess(bus, sc, args.shield, world, args.world, args.seed, args.realtime,
                                 args.tick_s, max_ticks, tuple(args.wait_for), stop,
-                                args.ready_timeout, args.stall_timeout, args.completeness)
+                                args.ready_timeout, args.stall_timeout, args.completeness,
+                                keyring=getattr(args, "keyring", NO_AUTH), halting=halting_of(args))
             summary = proc.run()
         finally:
             world.close()
@@ -176,6 +194,18 @@ def run(args: argparse.Namespace) -> int:
         print(f"world: {summary['end']}", file=sys.stderr)
         return 1
     return exit_status(summary)
+
+
+def halting_of(args: argparse.Namespace) -> dict:
+    """The halting options as :class:`WorldClock` fields (UserError naming a bad one)."""
+    for opt, v in (("--command-timeout", args.command_timeout), ("--comeback-s", args.comeback_s),
+                   ("--rejoin-wait", args.rejoin_wait)):
+        if not (v >= 0 and v != float("inf")):
+            raise UserError(opt, f"must be a finite number >= 0, got {v}")
+    if args.halt_after < 1:
+        raise UserError("--halt-after", f"must be at least 1, got {args.halt_after}")
+    return {"command_timeout": args.command_timeout or None, "halt_after": args.halt_after,
+            "comeback_s": args.comeback_s, "rejoin_wait": args.rejoin_wait}
 
 
 def build_parser() -> argparse.ArgumentParser:

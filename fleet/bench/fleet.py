@@ -68,6 +68,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", type=int, default=None, help=f"seeds 0..S-1 per cell (default {SEEDS})")
     p.add_argument("--completeness", default=None,
                    help="comma-separated completeness rules to compare (default reach,strict)")
+    p.add_argument("--auth", default=None,
+                   help="comma-separated authentication schemes to compare (none, hmac, ed25519; default none)")
     p.add_argument("--max-ticks", type=int, default=None, help="tick budget of every run (overrides the cap)")
     p.add_argument("--max-ticks-cap", type=int, default=4000, help="cap on the default tick budget")
     p.add_argument("--stall-ticks", type=int, default=300,
@@ -89,6 +91,7 @@ class Job:
     stall_ticks: int
     maps_dir: str | None
     completeness: str = "reach"
+    auth: str = "none"
 
 
 def _csv(text: str | None, default: tuple, conv, name: str) -> tuple:
@@ -110,6 +113,16 @@ def rules_from_args(args: argparse.Namespace) -> tuple[str, ...]:
         if r not in RULES:
             raise UserError("--completeness", f"unknown rule {r!r} (choose from {', '.join(RULES)})")
     return rules
+
+
+def auths_from_args(args: argparse.Namespace) -> tuple[str, ...]:
+    """The authentication schemes of the matrix (``--auth``); UserError on an unknown one."""
+    from fleet.wire.auth import SCHEMES
+    schemes = _csv(getattr(args, "auth", None), ("none",), str, "--auth")
+    for a in schemes:
+        if a not in SCHEMES:
+            raise UserError("--auth", f"unknown scheme {a!r} (choose from {', '.join(SCHEMES)})")
+    return schemes
 
 
 def matrix_from_args(args: argparse.Namespace) -> tuple[tuple[str, ...], tuple[int, ...], tuple[float, ...], int]:
@@ -193,7 +206,7 @@ def run_job(job: Job) -> dict:
     _CPU.clear()
     stalled = False
     sim = FleetSim(sc, "beta", LossNetwork(job.seed, LinkSpec(job.drop)), job.seed,
-                   completeness=job.completeness, step_fn=timed_step(step))
+                   completeness=job.completeness, step_fn=timed_step(step), auth=job.auth)
     for cfg in sim.cfgs.values():  # the D tables are built before the robots start (Eq. 28)
         cfg.controller
     gc.collect()
@@ -203,7 +216,7 @@ def run_job(job: Job) -> dict:
         if job.stall_ticks and min(s.still.values()) >= job.stall_ticks:
             raise _Stall
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         res = sim.run(max_ticks, on_tick=on_tick)
     except _Stall:
@@ -211,13 +224,13 @@ def run_job(job: Job) -> dict:
         res = sim.result
         res.arrived = [res.arrival_tick[i] is not None for i in sc.roster]
         end_verdict(res, sim.still, sim.last_reason, sc.roster)
-    wall = time.perf_counter() - t0
+    wall, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     gc.unfreeze()
     lat = np.asarray(_LAT, dtype=np.float64)
     cpu = np.asarray(_CPU, dtype=np.float64)
     ok = res.all_arrived
     return {"map": job.map, "robots": job.robots, "drop": job.drop, "seed": job.seed,
-            "completeness": job.completeness, "full_knowledge": res.full_knowledge,
+            "completeness": job.completeness, "auth": job.auth, "cpu_seconds": cpu_s, "full_knowledge": res.full_knowledge,
             "ticks": res.ticks, "max_ticks": max_ticks, "all_arrived": ok, "arrived": sum(res.arrived),
             "violations": len(res.violations), "violation_examples": [str(v) for v in res.violations[:3]],
             "deadlock": bool(res.deadlock) and not ok, "stalled": (stalled or res.stalled) and not ok,
@@ -244,10 +257,10 @@ def _median(xs: list) -> float | None:
 
 def lossless_ratios(runs: list[dict]) -> None:
     """Per successful run, its makespan over the lossless run's of the same map, N, seed and rule."""
-    base = {(r["map"], r["robots"], r["seed"], r["completeness"]): r["makespan"]
+    base = {(r["map"], r["robots"], r["seed"], r["completeness"], r["auth"]): r["makespan"]
             for r in runs if r["drop"] == 0.0}
     for r in runs:
-        b = base.get((r["map"], r["robots"], r["seed"], r["completeness"]))
+        b = base.get((r["map"], r["robots"], r["seed"], r["completeness"], r["auth"]))
         r["lossless_ratio"] = r["makespan"] / b if r["makespan"] is not None and b else None
 
 
@@ -256,19 +269,20 @@ def aggregate(runs: list[dict]) -> list[dict]:
     lossless_ratios(runs)
     cells: dict[tuple, list[dict]] = {}
     for r in runs:
-        cells.setdefault((r["map"], r["robots"], r["drop"], r["completeness"]), []).append(r)
-    lossless = {(m, n, c): _median([r["makespan"] for r in rs])
-                for (m, n, d, c), rs in cells.items() if d == 0.0}
+        cells.setdefault((r["map"], r["robots"], r["drop"], r["completeness"], r["auth"]), []).append(r)
+    lossless = {(m, n, c, a): _median([r["makespan"] for r in rs])
+                for (m, n, d, c, a), rs in cells.items() if d == 0.0}
     out = []
-    for (m, n, d, rule), rs in sorted(cells.items(), key=lambda kv: (MAPS.index(kv[0][0]), kv[0][1],
-                                                                     RULES.index(kv[0][3]), kv[0][2])):
+    for (m, n, d, rule, auth), rs in sorted(cells.items(), key=lambda kv: (MAPS.index(kv[0][0]), kv[0][1],
+                                                                           RULES.index(kv[0][3]), kv[0][2],
+                                                                           kv[0][4])):
         med = _median([r["makespan"] for r in rs])
-        base = lossless.get((m, n, rule))
+        base = lossless.get((m, n, rule, auth))
         lat = np.concatenate([r["latency"] for r in rs]) if rs else np.empty(0)
         cpu = np.concatenate([r["cpu"] for r in rs]) if rs else np.empty(0)
         robot_ticks = sum(r["ticks"] * r["robots"] for r in rs)
         out.append({
-            "map": m, "robots": n, "drop": d, "completeness": rule, "seeds": len(rs),
+            "map": m, "robots": n, "drop": d, "completeness": rule, "auth": auth, "seeds": len(rs),
             "makespan_median": med, "lossless_makespan_median": base,
             "makespan_vs_lossless": med / base if med is not None and base else None,
             "full_knowledge": _mean([r["full_knowledge"] for r in rs]),
@@ -292,6 +306,7 @@ def aggregate(runs: list[dict]) -> list[dict]:
             "cpu_median_ms": float(np.median(cpu) * 1e3) if cpu.size else None,
             "cpu_p99_ms": 1e3 * percentile(cpu, 0.99) if cpu.size else None,
             "robot_ticks_per_s": robot_ticks / max(1e-9, sum(r["wall_seconds"] for r in rs)),
+            "ticks_per_cpu_s": sum(r["ticks"] for r in rs) / max(1e-9, sum(r["cpu_seconds"] for r in rs)),
             "violation_examples": [v for r in rs for v in r["violation_examples"]][:3],
         })
     return out
@@ -302,17 +317,17 @@ def _f(x, spec: str) -> str:
 
 
 def markdown(cells: list[dict]) -> str:
-    hdr = ["map", "N", "rule", "drop", "seeds", "success", "arrived", "viol.", "deadl./stalled", "budget out",
+    hdr = ["map", "N", "rule", "auth", "drop", "seeds", "success", "arrived", "viol.", "deadl./stalled", "budget out",
            "ticks", "makespan/LB", "SoC/LB", "median makespan vs lossless", "full knowl.", "avoid.",
-           "lat. median ms", "lat. p99 ms", "cpu median ms", "cpu p99 ms"]
-    rows = [[c["map"], str(c["robots"]), c["completeness"], f"{c['drop']:g}", str(c["seeds"]),
+           "lat. median ms", "lat. p99 ms", "cpu median ms", "cpu p99 ms", "ticks/CPU s"]
+    rows = [[c["map"], str(c["robots"]), c["completeness"], c["auth"], f"{c['drop']:g}", str(c["seeds"]),
              f"{c['success_rate']:.0%}",
              f"{c['robots_arrived']:.1f}/{c['robots']}", str(c["violations"]),
              f"{c['deadlocks']}/{c['stalled']}", str(c["budget_exhausted"]), _f(c["ticks"], ".0f"),
              _f(c["makespan_ratio"], ".2f"), _f(c["soc_ratio"], ".2f"), _f(c["makespan_vs_lossless"], ".2f"),
              _f(c["full_knowledge"], ".1%"), _f(c["avoidance_trajectories"], ".1f"),
              _f(c["latency_median_ms"], ".3f"), _f(c["latency_p99_ms"], ".3f"), _f(c["cpu_median_ms"], ".3f"),
-             _f(c["cpu_p99_ms"], ".3f")] for c in cells]
+             _f(c["cpu_p99_ms"], ".3f"), _f(c["ticks_per_cpu_s"], ".1f")] for c in cells]
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(hdr)]
     lines = ["| " + " | ".join(h.ljust(w) for h, w in zip(hdr, widths)) + " |",
              "|" + "|".join(("-" * (w + 2)) if i == 0 else ("-" * (w + 1) + ":") for i, w in enumerate(widths)) + "|"]
@@ -386,13 +401,14 @@ def cmd_fleet(args: argparse.Namespace) -> int:
     for m in maps:  # fail fast (exit 2) on missing maps and too-large fleets
         for n in sizes:
             scenario(m, n, 0, args.maps_dir)
-    jobs = [Job(m, n, d, s, args.max_ticks, args.max_ticks_cap, args.stall_ticks, args.maps_dir, c)
-            for m in maps for n in sizes for d in drops for s in range(seeds) for c in rules]
+    schemes = auths_from_args(args)
+    jobs = [Job(m, n, d, s, args.max_ticks, args.max_ticks_cap, args.stall_ticks, args.maps_dir, c, a)
+            for m in maps for n in sizes for d in drops for s in range(seeds) for c in rules for a in schemes]
     t0 = time.perf_counter()
     runs = run_matrix(jobs, args.workers, progress=sys.stderr.isatty() or bool(args.out))
     cells = aggregate(runs)
     meta = {"maps": list(maps), "sizes": list(sizes), "drops": list(drops), "seeds": seeds,
-            "shield": "beta", "completeness": list(rules), "max_ticks": args.max_ticks, "max_ticks_cap": args.max_ticks_cap,
+            "shield": "beta", "completeness": list(rules), "auth": list(schemes), "max_ticks": args.max_ticks, "max_ticks_cap": args.max_ticks_cap,
             "stall_ticks": args.stall_ticks, "workers": args.workers,
             "wall_seconds": round(time.perf_counter() - t0, 1), "warehouse": WAREHOUSE}
     doc = {"config": meta, "cells": cells,

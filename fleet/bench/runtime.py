@@ -16,6 +16,9 @@ gives its ticks per second and its decision latency per tick (the N ``step()`` c
 timed by passing a timed ``step`` to ``FleetSim``), and the world library alone executes the simulation's
 commands in-process (``world alone``: the ceiling the world puts on the runtime).  Each cell is
 the median over ``--repeat`` runs.
+Every cell is measured once per ``--auth`` scheme (default ``none,hmac``), in the same table:
+``fleet run --auth S`` (every message sealed and checked, docs/security.md) and ``fleet sim --auth
+S`` (each packet sealed once, every copy opened per receiver).
 Nothing here is asserted; ``docs/performance.md`` keeps a table with the command and machine.
 """
 from __future__ import annotations
@@ -32,6 +35,7 @@ from pathlib import Path
 from fleet.bench.common import maps_dir
 from fleet.runtime.launch import new_prefix, run_fleet
 from fleet.wire import protocol
+from fleet.wire.auth import SCHEMES
 from fleet.wire.errors import UserError
 
 SIZES = (3, 4, 10, 20)
@@ -61,12 +65,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the completeness rule of every run (default reach, docs/semantics.md 3a)")
     p.add_argument("--maps-dir",
                    help="directory of the MAPF benchmark maps (default: the maps shipped in the package)")
+    p.add_argument("--auth", default="none,hmac",
+                   help="comma-separated authentication schemes to compare (none, hmac, ed25519)")
     p.add_argument("--out", metavar="FILE.md", help="also write the Markdown table to FILE.md")
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
+    p.add_argument("--foxglove", action="store_true",
+                   help="next to each cell, the same runs with fleet run --foxglove (the live view serving)")
     p.set_defaults(func=cmd_bench_runtime)
 
 
-def sim_row(args: list[str], seed: int) -> dict:
+def sim_row(args: list[str], seed: int, auth: str = "none") -> dict:
     """``fleet sim`` on the same scenario: ticks/s and the per-tick time of all decisions."""
     import fleet.runtime.sim as sim_mod
     from fleet.mission.options import add_scenario_args, network_from_args, scenario_from_args
@@ -99,7 +107,7 @@ def sim_row(args: list[str], seed: int) -> dict:
 
     t0 = time.perf_counter()
     res = sim_mod.FleetSim(sc, a.shield, network_from_args(a, sc, deadline_s=1.0), a.seed, sink=sink,
-                           completeness=a.completeness, step_fn=timed).run(
+                           completeness=a.completeness, step_fn=timed, auth=auth).run(
         default_max_ticks(sc), on_tick=on_tick)
     wall = time.perf_counter() - t0
     return {"ticks": res.ticks, "ticks_per_s": res.ticks / wall,
@@ -123,9 +131,9 @@ def world_alone(kind: str, sc, commands: dict[int, dict[int, int]]) -> float:
         world.close()
 
 
-def run_row(args: list[str], world: str, seed: int) -> dict:
-    r = run_fleet(["run", *args, "--world", world, "--seed", str(seed), "--prefix", new_prefix("bench"), "--json"],
-                  timeout=1800)
+def run_row(args: list[str], world: str, seed: int, extra: tuple[str, ...] = ()) -> dict:
+    r = run_fleet(["run", *args, "--world", world, "--seed", str(seed), "--prefix", new_prefix("bench"), "--json",
+                   *extra], timeout=1800)
     if r.summary is None:
         raise UserError("fleet run", f"no summary (exit {r.returncode}): {r.stderr.strip()[-400:]}")
     s = r.summary
@@ -135,6 +143,19 @@ def run_row(args: list[str], world: str, seed: int) -> dict:
             "realtime_factor": s["sim_time_s"] / (s["ticks"] / s["ticks_per_s"]) if s["ticks_per_s"] else None,
             "all_arrived": s["all_arrived"], "collisions": s["collisions"],
             "min_distance_m": s["min_distance_m"]}
+
+
+def _foxglove_row(plain: dict, sargs: list[str], world: str, args: argparse.Namespace) -> dict:
+    """The cell of ``plain`` again with ``fleet run --foxglove`` (no client connected: the live view
+    derives and logs every frame; the SDK drops them); ``foxglove_cost`` is the tick-rate loss."""
+    from fleet.wire.zconfig import free_port
+    run = _median([run_row(sargs, world, args.seed, ("--foxglove", f"127.0.0.1:{free_port()}"))
+                   for _ in range(args.repeat)])
+    run["world_alone_ticks_per_s"] = plain["run"]["world_alone_ticks_per_s"]
+    run["foxglove_cost"] = 1 - run["ticks_per_s"] / plain["run"]["ticks_per_s"]
+    print(f"N={plain['n']} {world} + foxglove: {run['ticks_per_s']:.0f} ticks/s "
+          f"({100 * run['foxglove_cost']:+.1f} % slower)", file=sys.stderr)
+    return {**plain, "world": f"{world} + foxglove", "run": run}
 
 
 def _median(rows: list[dict]) -> dict:
@@ -158,15 +179,16 @@ def machine() -> str:
 
 
 def table(rows: list[dict]) -> str:
-    head = ("| N | scenario | world | ticks | fleet run ticks/s | decision latency median / p99 [ms] "
+    head = ("| N | scenario | world | auth | ticks | fleet run ticks/s | decision latency median / p99 [ms] "
             "| real-time factor | world alone ticks/s | fleet sim ticks/s | sim decisions median / p99 [ms] "
             "| arrived, violations |\n"
-            "|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---|\n")
+            "|---:|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|\n")
     lines = []
     for r in rows:
         run, sim = r["run"], r["sim"]
         rt = f"{run['realtime_factor']:.0f}x" if run.get("realtime_factor") else "-"
-        lines.append(f"| {r['n']} | {r['scenario']} | {r['world']} | {run['ticks']} | {run['ticks_per_s']:.0f} "
+        lines.append(f"| {r['n']} | {r['scenario']} | {r['world']} | {r.get('auth', 'none')} | {run['ticks']} "
+                     f"| {run['ticks_per_s']:.0f} "
                      f"| {run['latency_median_ms']:.2f} / {run['latency_p99_ms']:.2f} | {rt} "
                      f"| {run['world_alone_ticks_per_s']:.0f} | {sim['ticks_per_s']:.0f} | {sim['latency_median_ms']:.2f} / {sim['latency_p99_ms']:.2f} "
                      f"| {'all' if run['all_arrived'] else 'NOT all'}, {run['collisions']} |")
@@ -187,19 +209,25 @@ def cmd_bench_runtime(args: argparse.Namespace) -> int:
             raise UserError("--sizes", f"{n}: use 3, 4, 10 or up to 32 (random-32-32-20's agents)")
     if args.repeat < 1:
         raise UserError("--repeat", "must be at least 1")
+    schemes = [a for a in args.auth.split(",") if a]
+    for a in schemes:
+        if a not in SCHEMES:
+            raise UserError("--auth", f"unknown scheme {a!r} (expected {', '.join(SCHEMES)})")
     rows = []
-    for n in sizes:
+    for n, auth in [(n, a) for n in sizes for a in schemes]:  # auth on and off, side by side
         sargs = [*scenario_args(n, args.maps_dir), "--completeness", args.completeness]
-        sims = [sim_row(sargs, args.seed) for _ in range(args.repeat)]
+        sims = [sim_row(sargs, args.seed, auth) for _ in range(args.repeat)]
         sim = _median(sims)
         for w in worlds:
-            run = _median([run_row(sargs, w, args.seed) for _ in range(args.repeat)])
+            run = _median([run_row(sargs, w, args.seed, ("--auth", auth)) for _ in range(args.repeat)])
             run["world_alone_ticks_per_s"] = statistics.median(
                 world_alone(w, sims[0]["scenario"], sims[0]["commands"]) for _ in range(args.repeat))
             name = sargs[1] if sargs[0] == "--scenario" else Path(sargs[1]).stem
-            rows.append({"n": n, "scenario": name, "world": w, "run": run, "sim": sim})
-            print(f"N={n} {w}: {run['ticks_per_s']:.0f} ticks/s, latency {run['latency_median_ms']:.2f} ms "
+            rows.append({"n": n, "scenario": name, "world": w, "auth": auth, "run": run, "sim": sim})
+            print(f"N={n} {w} auth {auth}: {run['ticks_per_s']:.0f} ticks/s, latency {run['latency_median_ms']:.2f} ms "
                   f"(sim {sim['ticks_per_s']:.0f} ticks/s)", file=sys.stderr)
+            if args.foxglove:
+                rows.append(_foxglove_row(rows[-1], sargs, w, args))
     md = table(rows)
     cmd = "fleet bench runtime " + " ".join(a for a in sys.argv[3:]) if sys.argv[1:3] == ["bench", "runtime"] \
         else "fleet bench runtime"

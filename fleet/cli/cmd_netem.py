@@ -12,15 +12,22 @@ from __future__ import annotations
 import argparse
 import json
 
+import time
+
 import zenoh
 
 from fleet.mission.options import link_spec, parse_ge
 from fleet.wire import keys, protocol
 from fleet.wire.bus import add_connection_args, open_bus
+from fleet.mission.spec import load_spec
+from fleet.wire.auth import Guard
 from fleet.wire.errors import UserError
+from fleet.wire.sansio import Out
 from netem.settings import describe_spec
 
 QUERY_TIMEOUT_S = 5.0
+SPEC_HELP = ("the run spec holding the cli identity's keys (fleet run writes spec-cli.json in its log "
+             "directory; default: the last fleet run's): the relay obeys only an authenticated change")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,17 +42,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--duplicate", type=float, help="duplication probability")
     s.add_argument("--clear", action="store_true", help="remove the link's override (or all loss)")
     s.add_argument("--json", action="store_true", help="print the acknowledged settings as JSON")
+    s.add_argument("--spec", metavar="FILE", help=SPEC_HELP)
     add_connection_args(s, required=False)
     s.set_defaults(func=cmd_set)
     w = nsub.add_parser("show", help="print the loss settings in force")
     w.add_argument("--json", action="store_true", help="print the settings as JSON")
+    w.add_argument("--spec", metavar="FILE", help=SPEC_HELP)
     add_connection_args(w, required=False)
     w.set_defaults(func=cmd_show)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
 def _target(args: argparse.Namespace) -> None:
-    """Fill --connect/--prefix from the last ``fleet run`` when not given."""
+    """Fill --connect/--prefix (and --credentials) from the last ``fleet run`` when not given."""
     if args.connect and args.prefix:
         return
     from fleet.cli.cmd_run import run_file
@@ -56,6 +65,28 @@ def _target(args: argparse.Namespace) -> None:
                         "(fleet run prints them)") from None
     args.connect = args.connect or [note["connect"]]
     args.prefix = args.prefix or note["prefix"]
+    args.credentials = args.credentials or note.get("credentials")  # the run's ``cli`` identity
+    args.spec = args.spec or note.get("spec")  # the cli identity's message keys (fleet.wire.auth)
+
+
+def _guard(args: argparse.Namespace) -> Guard:
+    """The cli identity of ``--spec`` (none without one); its seqs start at the wall clock in ns,
+    so two invocations never reuse a ``(tick, seq)`` the relay has seen."""
+    spec = args.spec or spec_for(args.prefix)
+    if not spec:
+        return Guard()
+    return Guard(load_spec(spec).keyring, seq0=time.time_ns())
+
+
+def spec_for(prefix: str | None) -> str | None:
+    """The cli identity's spec that ``fleet run`` noted for the run under ``prefix`` (if any)."""
+    from fleet.cli.cmd_run import auth_note
+    if not prefix:
+        return None
+    try:
+        return json.loads(auth_note(prefix).read_text()).get("spec")
+    except (OSError, ValueError):
+        return None
 
 
 def spec_of(args: argparse.Namespace) -> dict:
@@ -74,12 +105,18 @@ def spec_of(args: argparse.Namespace) -> dict:
 
 def _query(args: argparse.Namespace, rel: str, payload: bytes | None) -> protocol.NetemState:
     _target(args)
+    guard = _guard(args)
+    if payload is not None:
+        payload = guard.seal([Out(rel, payload)], 0)[0].payload
     bus = open_bus(args, None)
     try:
         replies = bus.session.get(bus.key(rel), payload=payload, timeout=QUERY_TIMEOUT_S)
         for reply in replies:
             if reply.ok is not None:
-                msg = protocol.decode(reply.ok.payload.to_bytes())
+                data = guard.open(keys.NETEM_STATE, reply.ok.payload.to_bytes())
+                if data is None:
+                    raise UserError("--spec", "the relay's reply is not authentic for this run's keys")
+                msg = protocol.decode(data)
                 if isinstance(msg, protocol.NetemState):
                     return msg
             else:

@@ -9,6 +9,7 @@ from fleet.mission.options import add_scenario_args, check_faults, network_from_
 from fleet.mission.results import default_max_ticks, show_summary
 from fleet.mission.scenario import builtin_names, load_scenario
 from fleet.runtime.sim import FleetSim
+from fleet.wire.auth import NONE, SCHEMES
 from fleet.wire.errors import UserError
 
 
@@ -22,6 +23,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rejoin", action="append", default=[], metavar="ID@TICK",
                    help="a new controller of a halted robot rejoins at TICK (repeatable)")
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
+    p.add_argument("--auth", choices=SCHEMES, default=NONE,
+                   help="seal every packet and open every copy per receiver, to measure the cost of "
+                        "fleet run's authentication (default none: one process has no bus to attack)")
     p.add_argument("--record", metavar="FILE.mcap", help="record the run to MCAP")
     p.add_argument("--progress", action="store_true", help="show the progress bar even when not a TTY")
     p.set_defaults(func=cmd_sim)
@@ -53,7 +57,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         recorder = open_recorder(args.record, sc, args, shield=args.shield, seed=args.seed,
                                  network=net, source="fleet sim")
     sim = FleetSim(sc, args.shield, net, args.seed, sink=recorder.sink if recorder else None,
-                   completeness=args.completeness, halts=halts, rejoins=rejoins)
+                   completeness=args.completeness, halts=halts, rejoins=rejoins, auth=args.auth)
     bar = Progress(max_ticks, len(sc.robots), force=args.progress and not args.json)
 
     def tick(s: FleetSim) -> None:
@@ -67,5 +71,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         bar.close()
         if recorder:
             recorder.close()
-    show_summary(res.summary(), args.json, args.record, sys.stdout)
+    summary = res.summary()
+    if args.auth != NONE:
+        summary["auth"] = sim.auth_summary()
+    show_summary(summary, args.json, args.record, sys.stdout)
     return res.exit_status

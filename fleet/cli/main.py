@@ -21,6 +21,8 @@ COMMAND_MODULES = (
     "fleet.cli.cmd_components",
     "fleet.cli.cmd_check",
     "fleet.cli.cmd_spec",
+    "fleet.cli.cmd_certs",
+    "fleet.cli.cmd_nemesis",
 )
 
 

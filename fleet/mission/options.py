@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from fleet.mission.scenario import Scenario, from_mapf, load_scenario
+from fleet.mission.scenario import MAX_MAP_CELLS, Scenario, from_mapf, load_scenario
 from fleet.mission.spec import SpecAction
 from fleet.wire.errors import UserError
 from netem.loss import LinkSpec, LossNetwork, LossSpecError
@@ -24,6 +24,9 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--scen", help="a MAPF .scen file for --map, or a shipped one's name "
                                   "(else seeded random starts/targets)")
     g.add_argument("--robots", type=int, default=None, help="robots taken from --scen (default 8)")
+    g.add_argument("--max-map-cells", type=int, default=MAX_MAP_CELLS, metavar="N",
+                   help=f"refuse maps of more than N cells (default {MAX_MAP_CELLS}: every MAPF "
+                        "benchmark map); a larger map needs memory in proportion")
     g.add_argument("--shield", choices=("alpha", "beta"), default="beta",
                    help="alpha: collision avoidance (Eq. 34); beta: + deadlock avoidance (Eq. 38)")
     g.add_argument("--completeness", choices=("reach", "strict"), default="reach",
@@ -45,13 +48,16 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
     spec = getattr(args, "spec", None)
     if spec is not None:
         return spec.scenario
+    cells = getattr(args, "max_map_cells", MAX_MAP_CELLS)
+    if cells < 1:
+        raise UserError("--max-map-cells", f"must be at least 1, got {cells}")
     if args.map_file:
         if args.scenario:
             raise UserError("--scenario", "give either --scenario or --map, not both")
-        return from_mapf(args.map_file, args.scen, args.robots or 8, args.seed)
+        return from_mapf(args.map_file, args.scen, args.robots or 8, args.seed, max_cells=cells)
     if args.scen or args.robots is not None:
         raise UserError("--scen" if args.scen else "--robots", "only valid with --map")
-    return load_scenario(args.scenario or DEFAULT_SCENARIO)
+    return load_scenario(args.scenario or DEFAULT_SCENARIO, cells)
 
 
 def _prob(v: float, name: str) -> float:

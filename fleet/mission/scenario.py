@@ -17,9 +17,15 @@ TOML format (see ``fleet/mission/scenarios/*.toml``)::
     target_heading = 90     # optional: the target is then a state, not just a cell
 
 Validation (:func:`validate`) raises :class:`~fleet.wire.errors.UserError` naming the field.
+
+Every loader assumes hostile input: a file larger than its map-size limit allows is refused
+before it is read, binary or non-UTF-8 text, non-finite numbers (``inf``, ``nan``), nesting too
+deep and a map of more than ``max_cells`` cells (:data:`MAX_MAP_CELLS` unless ``--max-map-cells``
+raises it) are each one :class:`UserError`, never a traceback or gigabytes of memory.
 """
 from __future__ import annotations
 
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +43,38 @@ BUILTIN_DIR = Path(__file__).parent / "scenarios"
 MAPS_DIR = Path(__file__).parent / "mapf"  # the MAPF benchmark maps shipped as package data
 KHEPERA_RADIUS = 0.0704
 KHEPERA_ERROR = 0.02
+MAX_MAP_CELLS = 1 << 20  # 1024 x 1024: every MAPF benchmark map; --max-map-cells raises it
+
+
+def max_file_bytes(max_cells: int) -> int:
+    """The largest map, scenario or .scen file read for a limit of ``max_cells`` cells: a cell is
+    a byte, a row of one cell three (CR LF); plus 1 MiB for headers, robots and .scen agents."""
+    return 4 * max_cells + (1 << 20)
+
+
+def read_text(path: Path, what: str, max_cells: int = MAX_MAP_CELLS) -> str:
+    """The UTF-8 text of ``path``; UserError naming the file if unreadable, too large or binary."""
+    limit = max_file_bytes(max_cells)
+    try:
+        size = path.stat().st_size
+        if size > limit:
+            raise UserError(str(path), f"{what} of {size} bytes is larger than the limit of {limit} "
+                                       f"bytes (--max-map-cells raises it)")
+        data = path.read_bytes()
+    except OSError as exc:
+        raise UserError(str(path), f"cannot read {what}: {exc.strerror}") from None
+    if b"\0" in data:
+        raise UserError(str(path), f"{what} is a binary file, not text")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise UserError(str(path), f"{what} is not UTF-8 text (byte {exc.start})") from None
+
+
+def _check_cells(width: int, height: int, max_cells: int, where: str) -> None:
+    if width * height > max_cells:
+        raise UserError(where, f"map of {width} x {height} = {width * height} cells is larger than "
+                               f"the limit of {max_cells} cells (--max-map-cells raises it)")
 
 
 @dataclass(frozen=True)
@@ -69,12 +107,9 @@ class Scenario:
         return tuple(r.robot_id for r in self.robots)
 
 
-def load_map_file(path: Path, g: float = 0.2) -> GridMap:
+def load_map_file(path: Path, g: float = 0.2, max_cells: int = MAX_MAP_CELLS) -> GridMap:
     """Read a MAPF benchmark ``.map`` file (header, then rows top first)."""
-    try:
-        lines = path.read_text().splitlines()
-    except OSError as exc:
-        raise UserError(str(path), f"cannot read map file: {exc.strerror}") from None
+    lines = read_text(path, "map file", max_cells).splitlines()
     header: dict[str, str] = {}
     i = 0
     while i < len(lines) and lines[i].strip() != "map":
@@ -88,6 +123,9 @@ def load_map_file(path: Path, g: float = 0.2) -> GridMap:
         h, w = int(header["height"]), int(header["width"])
     except (KeyError, ValueError):
         raise UserError(str(path), "header needs integer 'height' and 'width'") from None
+    if h < 1 or w < 1:
+        raise UserError(str(path), f"height and width must be positive, got {h} x {w}")
+    _check_cells(w, h, max_cells, str(path))
     rows = [ln.rstrip("\r") for ln in lines[i + 1:i + 1 + h]]
     if len(rows) != h or any(len(r) != w for r in rows):
         raise UserError(str(path), f"expected {h} rows of {w} columns")
@@ -97,13 +135,10 @@ def load_map_file(path: Path, g: float = 0.2) -> GridMap:
         raise UserError(str(path), str(exc)) from None
 
 
-def load_scen_file(path: Path, grid: GridMap, robots: int, map_name: str | None = None
-                   ) -> tuple[RobotSpec, ...]:
+def load_scen_file(path: Path, grid: GridMap, robots: int, map_name: str | None = None,
+                   max_cells: int = MAX_MAP_CELLS) -> tuple[RobotSpec, ...]:
     """The first ``robots`` agents of a MAPF ``.scen`` file (x = column, y = row from the top)."""
-    try:
-        lines = path.read_text().splitlines()
-    except OSError as exc:
-        raise UserError(str(path), f"cannot read scenario file: {exc.strerror}") from None
+    lines = read_text(path, "scenario file", max_cells).splitlines()
     if not lines or not lines[0].startswith("version"):
         raise UserError(str(path), "not a MAPF .scen file (no 'version' line)")
     specs: list[RobotSpec] = []
@@ -130,6 +165,8 @@ def load_scen_file(path: Path, grid: GridMap, robots: int, map_name: str | None 
 def _num_pair(v: object, where: str) -> tuple[float, float]:
     if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
         raise UserError(where, "expected a pair of numbers [x, y]")
+    if not all(math.isfinite(x) and abs(x) < 1e15 for x in v):
+        raise UserError(where, f"expected a pair of finite numbers [x, y], got {v!r}")
     return (float(v[0]), float(v[1]))
 
 
@@ -153,7 +190,7 @@ def _heading(r: dict, key: str, where: str) -> int | None:
     if key not in r:
         return None
     v = r[key]
-    if not isinstance(v, (int, float)) or isinstance(v, bool):
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or abs(v) > 1e15:
         raise UserError(f"{where}.{key}", "expected degrees (0, 90, 180 or 270)")
     try:
         return heading_from_degrees(float(v))
@@ -161,21 +198,25 @@ def _heading(r: dict, key: str, where: str) -> int | None:
         raise UserError(f"{where}.{key}", str(exc)) from None
 
 
-def parse_scenario(text: str, origin: str = "<scenario>", base: Path | None = None) -> Scenario:
+def parse_scenario(text: str, origin: str = "<scenario>", base: Path | None = None,
+                   max_cells: int = MAX_MAP_CELLS) -> Scenario:
     """Parse and validate a TOML scenario; ``origin`` names the file in errors."""
     try:
         d = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise UserError(origin, f"malformed TOML: {exc}") from None
+    except RecursionError:
+        raise UserError(origin, "malformed TOML: nested too deeply") from None
     g = _positive(d, "grid", 0.2, origin)
     r_d = _positive(d, "robot_radius", KHEPERA_RADIUS, origin)
     e = _positive(d, "position_error", KHEPERA_ERROR, origin, allow_zero=True)
     if "map" in d and "map_file" in d:
         raise UserError(f"{origin}: map", "give either map or map_file, not both")
     if "map_file" in d:
-        grid = load_map_file((base or Path.cwd()) / str(d["map_file"]), g)
+        grid = load_map_file((base or Path.cwd()) / str(d["map_file"]), g, max_cells)
     elif "map" in d and isinstance(d["map"], str):
         rows = [ln.strip() for ln in d["map"].strip().splitlines() if ln.strip()]
+        _check_cells(len(rows[0]) if rows else 0, len(rows), max_cells, f"{origin}: map")
         try:
             grid = GridMap.from_rows(rows, g)
         except ValueError as exc:
@@ -200,7 +241,8 @@ def parse_scenario(text: str, origin: str = "<scenario>", base: Path | None = No
 
 def _positive(d: dict, key: str, default: float, origin: str, allow_zero: bool = False) -> float:
     v = d.get(key, default)
-    if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0 or (v == 0 and not allow_zero):
+    if (not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0
+            or (v == 0 and not allow_zero)):
         raise UserError(f"{origin}: {key}", f"expected a positive number of metres, got {v!r}")
     return float(v)
 
@@ -232,7 +274,7 @@ def builtin_names() -> list[str]:
     return sorted(p.stem for p in BUILTIN_DIR.glob("*.toml"))
 
 
-def load_scenario(name_or_path: str) -> Scenario:
+def load_scenario(name_or_path: str, max_cells: int = MAX_MAP_CELLS) -> Scenario:
     """A built-in scenario by name, or a TOML file by path."""
     p = Path(name_or_path)
     if not p.suffix and (BUILTIN_DIR / f"{name_or_path}.toml").exists():
@@ -240,11 +282,8 @@ def load_scenario(name_or_path: str) -> Scenario:
     if not p.exists():
         raise UserError("--scenario", f"no scenario file or built-in named {name_or_path!r} "
                         f"(built-ins: {', '.join(builtin_names())})")
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise UserError(str(p), f"cannot read: {exc.strerror}") from None
-    return parse_scenario(text, str(p) if p.parent != BUILTIN_DIR else p.stem, p.parent)
+    text = read_text(p, "scenario file", max_cells)
+    return parse_scenario(text, str(p) if p.parent != BUILTIN_DIR else p.stem, p.parent, max_cells)
 
 
 def shipped_mapf_files(suffix: str) -> list[str]:
@@ -271,18 +310,19 @@ def resolve_mapf_file(value: str, option: str, suffix: str) -> Path:
                             f"(shipped: {names})")
 
 
-def from_mapf(map_path: str, scen_path: str | None, robots: int, seed: int = 0, g: float = 0.2) -> Scenario:
+def from_mapf(map_path: str, scen_path: str | None, robots: int, seed: int = 0, g: float = 0.2,
+              max_cells: int = MAX_MAP_CELLS) -> Scenario:
     """A scenario from MAPF benchmark files; without a .scen, seeded random distinct starts/targets.
 
     ``map_path`` and ``scen_path`` are paths or names of the shipped maps (:func:`resolve_mapf_file`).
     """
     map_file = resolve_mapf_file(map_path, "--map", ".map")
     scen_file = resolve_mapf_file(scen_path, "--scen", ".scen") if scen_path else None
-    grid = load_map_file(map_file, g)
+    grid = load_map_file(map_file, g, max_cells)
     if robots < 1:
         raise UserError("--robots", "must be at least 1")
     if scen_file is not None:
-        specs = load_scen_file(scen_file, grid, robots)
+        specs = load_scen_file(scen_file, grid, robots, max_cells=max_cells)
     else:
         specs = random_robots(grid, robots, seed)
     sc = Scenario(map_file.stem, grid, specs, source=f"map={map_file} scen={scen_file}")

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from fleet.mission.scenario import RobotSpec, Scenario, validate
+from fleet.wire.auth import NO_AUTH, Keyring
 from fleet.wire.errors import UserError
 from netem.loss import LinkSpec, LossNetwork
 from robot_agent.grid import GridMap
@@ -43,13 +44,15 @@ class RunSpec:
     connect: tuple[str, ...] = ()
     prefix: str = ""
     zenoh_config: str | None = None
+    keyring: Keyring = NO_AUTH  # this component's run id and keys (fleet.wire.auth); one file each
 
     def to_json(self) -> str:
         sc = self.scenario
         doc = {"v": SPEC_VERSION, "shield": self.shield, "completeness": self.completeness, "seed": self.seed,
                "network": self.network, "max_ticks": self.max_ticks, "realtime": self.realtime,
                "tick_s": self.tick_s, "connect": list(self.connect), "prefix": self.prefix,
-               "zenoh_config": self.zenoh_config, "scenario": scenario_data(sc)}
+               "zenoh_config": self.zenoh_config, "scenario": scenario_data(sc),
+               "auth": self.keyring.to_data()}
         return json.dumps(doc, indent=1, sort_keys=True)
 
     def options(self) -> dict[str, Any]:
@@ -58,7 +61,7 @@ class RunSpec:
                 "max_ticks": self.max_ticks, "realtime": self.realtime, "tick_s": self.tick_s,
                 "connect": list(self.connect) or None, "prefix": self.prefix or None,
                 "zenoh_config": self.zenoh_config, "scenario": None, "map_file": None, "scen": None,
-                "robots": None}
+                "robots": None, "keyring": self.keyring}
 
     def network_model(self, deadline_s: float | None = None) -> LossNetwork:
         """The run's :class:`LossNetwork` (seeded streams as ``fleet sim`` and the relay use)."""
@@ -113,7 +116,8 @@ def parse_spec(text: str, origin: str) -> RunSpec:
                        int(d["seed"]), dict(d["network"]),
                        None if d["max_ticks"] is None else int(d["max_ticks"]), bool(d["realtime"]),
                        float(d["tick_s"]), tuple(str(c) for c in d["connect"]), str(d["prefix"]),
-                       None if d["zenoh_config"] is None else str(d["zenoh_config"]))
+                       None if d["zenoh_config"] is None else str(d["zenoh_config"]),
+                       Keyring.from_data(d.get("auth", {"scheme": "none"})))
         spec.network_model()  # the loss settings validate
     except KeyError as exc:
         raise UserError(origin, f"run spec field {exc.args[0]!r} missing") from None
@@ -137,7 +141,32 @@ def load_spec(path: str) -> RunSpec:
         raise UserError(path, f"cannot read the run spec: {exc.strerror}") from None
     except UnicodeDecodeError:
         raise UserError(path, "the run spec is not UTF-8 text") from None
-    return parse_spec(text, path)
+    _check_json(text, path)
+    try:
+        return parse_spec(text, path)
+    except (AttributeError, TypeError, ValueError, KeyError, IndexError, OverflowError) as exc:
+        raise UserError(path, f"bad run spec: {exc!r}") from None  # a field of the wrong shape
+
+
+def _finite_float(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v):
+        raise ValueError(f"number {text} is not finite")
+    return v
+
+
+def _no_constant(name: str) -> float:
+    raise ValueError(f"{name} is not a finite number")
+
+
+def _check_json(text: str, path: str) -> None:
+    """The run spec is JSON with finite numbers only (no NaN, Infinity or 1e999), not too deep."""
+    try:
+        json.loads(text, parse_float=_finite_float, parse_constant=_no_constant)
+    except RecursionError:
+        raise UserError(path, "not a run spec (JSON): nested too deeply") from None
+    except ValueError as exc:
+        raise UserError(path, f"not a run spec (JSON): {exc}") from None
 
 
 def write_spec(spec: RunSpec, path: Path) -> Path:
@@ -152,7 +181,10 @@ class SpecAction(argparse.Action):
     """``--spec FILE``: load the run spec and set every option it stands for on the namespace."""
 
     def __call__(self, parser, namespace, values, option_string=None) -> None:
-        spec = load_spec(str(values))
+        try:
+            spec = load_spec(str(values))
+        except UserError as exc:  # raised inside parse_args, before main() can catch it
+            parser.exit(2, f"{parser.prog}: error: {exc}\n")
         namespace.spec = spec
         for k, v in spec.options().items():
             setattr(namespace, k, v)

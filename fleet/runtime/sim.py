@@ -4,9 +4,16 @@ Every robot runs the same pure :func:`robot_agent.step.step` as the robot proces
 through :class:`netem.loss.LossNetwork`, the model the relay uses.  Each tick emits the messages
 the multi-process runtime puts on Zenoh (to an optional ``sink(topic_key, payload, tick)``), so a
 ``fleet sim --record`` file has the same channels as a ``fleet run --record`` file.
+
+With ``auth`` (``hmac`` or ``ed25519``, :mod:`fleet.wire.auth`) every robot seals its packet
+once and every receiver opens each copy with its own :class:`fleet.wire.auth.Gate` before its
+``step()``, as the robot processes do, so the cost of authentication is measured in one process.
+The sink still gets the bare messages (a recorder writes opened payloads), so a run's recording
+is the same with and without authentication; only its ``Summary`` gains an ``auth`` entry.
 """
 from __future__ import annotations
 
+import random
 from collections.abc import Callable
 from dataclasses import replace
 
@@ -16,6 +23,7 @@ from fleet.mission.scenario import Scenario
 from fleet.safety.ledger import Ledger
 from fleet.safety.monitor import check_tick
 from fleet.wire import keys, protocol
+from fleet.wire.auth import NONE, Sealer, make_keyrings, merge_tallies, robot_name, shared_gates
 from fleet.wire.records import decision_message
 from netem.loss import LossNetwork, fan_out, merge_arrivals
 from netem.settings import deterministic
@@ -41,8 +49,9 @@ class FleetSim:
     def __init__(self, sc: Scenario, shield: str, network: LossNetwork, seed: int,
                  sink: Sink | None = None, completeness: str = REACH,
                  halts: tuple[Fault, ...] = (), rejoins: tuple[Fault, ...] = (),
-                 step_fn: Callable[..., StepResult] | None = None, **params) -> None:
+                 step_fn: Callable[..., StepResult] | None = None, auth: str = NONE, **params) -> None:
         self.sc, self.shield, self.net, self.seed, self.sink = sc, shield, network, seed, sink
+        self._init_auth(auth)
         self.step_fn = step_fn or step  # the core's step(); a benchmark passes a timed wrapper
         self.completeness = completeness
         network.keep_late = completeness == REACH
@@ -60,6 +69,33 @@ class FleetSim:
         self.result = SimResult(sc.name, len(sc.robots), shield, drop, seed, completeness,
                                 arrival_tick={i: None for i in sc.roster},
                                 paths={r.robot_id: [r.start] for r in sc.robots})
+
+    def _init_auth(self, scheme: str) -> None:
+        """One sealer per robot and one gate per receiver, keys drawn from the seed (deterministic)."""
+        self.auth = scheme
+        names = [robot_name(i) for i in self.sc.roster]
+        rnd = random.Random(f"auth:{self.seed}")
+        rings = make_keyrings(scheme, names, rnd.randbytes)
+        self.sealers = {i: Sealer(rings[robot_name(i)]) for i in self.sc.roster}
+        gates = shared_gates({robot_name(i): rings[robot_name(i)] for i in self.sc.roster})  # one tag check a packet
+        self.gates = {i: gates[robot_name(i)] for i in self.sc.roster}
+        self.packet_keys = {i: keys.robot_key(keys.PACKET, i) for i in self.sc.roster}
+
+    def _open_arrivals(self, arrivals: dict[int, list]) -> dict[int, list[Packet]]:
+        """Each receiver opens every sealed copy it got (a rejected one would be dropped)."""
+        if self.auth == NONE:
+            return arrivals
+        out: dict[int, list[Packet]] = {}
+        for j, items in arrivals.items():
+            opened = self.gates[j].open_packet
+            out[j] = [p for p, env in items if opened(env) is not None]
+        return out
+
+    def auth_summary(self) -> dict:
+        """The receivers' rejections per reason and the duplicates they let through."""
+        per = {robot_name(i): g.tally() for i, g in self.gates.items() if g.tally()}
+        return {"scheme": self.auth, "rejected": per, "rejected_total": merge_tallies(per.values()),
+                "duplicates": sum(g.duplicates for g in self.gates.values())}
 
     def _emit(self, key: str, msg: object) -> None:
         """Send a protocol message (or raw packet bytes) to the sink; encode only if there is one."""
@@ -90,7 +126,7 @@ class FleetSim:
         k, res, sc = self.tick, self.result, self.sc
         news = self._news(k)
         before = {i: s[0] for i, s in self.sensed.items()}
-        arrivals = self.pending.pop(k, {})
+        arrivals = self._open_arrivals(self.pending.pop(k, {}))
         self._emit(keys.TICK, protocol.Tick(k, 0.0, news.halted,
                                             tuple((j, kr, c[0], c[1]) for j, kr, c in news.rejoined)))
         if self.sink is not None:
@@ -150,7 +186,11 @@ class FleetSim:
             for i in self.sc.roster:
                 if i in sent:
                     self._emit(keys.robot_key(keys.PACKET, i), encode_packet(sent[i]))
-        rows, arrivals = fan_out(self.net, self.sc.roster, k, sent,
+        offered: dict = sent
+        if self.auth != NONE:  # each packet sealed once by its sender; receivers open every copy
+            offered = {i: (p, self.sealers[i].seal(self.packet_keys[i], encode_packet(p), k))
+                       for i, p in sent.items()}
+        rows, arrivals = fan_out(self.net, self.sc.roster, k, offered,
                                  lambda i: "halted" if i in res.halted else "withheld")
         merge_arrivals(self.pending, arrivals)
         offered = [r for r in rows if r[3] not in ("halted", "withheld")]
@@ -176,7 +216,7 @@ class FleetSim:
 
         states = tuple(replace(s, tick=0, seq=0, memory=tuple((j, canon(p)) for j, p in s.memory))
                        for s in self.states.values())
-        pending = tuple(sorted((t - k, j, tuple(canon(p) for p in ps))
+        pending = tuple(sorted((t - k, j, tuple(canon(p[0] if isinstance(p, tuple) else p) for p in ps))
                                for t, by in self.pending.items() for j, ps in by.items()))
         return (states, tuple(self.sensed.values()), pending)  # kept whole: a hash collision would fake a proof
 
@@ -200,7 +240,10 @@ class FleetSim:
                 seen.add(key)
         res.arrived = [res.arrival_tick[i] is not None for i in self.sc.roster]
         end_verdict(res, self.still, self.last_reason, self.sc.roster)
-        self._emit(keys.SUMMARY, protocol.Summary(res.summary()))
+        summary = res.summary()
+        if self.auth != NONE:
+            summary["auth"] = self.auth_summary()
+        self._emit(keys.SUMMARY, protocol.Summary(summary))
         return res
 
 

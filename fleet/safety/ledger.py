@@ -136,14 +136,17 @@ class Ledger:
         kn, a = self.mem[i][j], self.age(i, j)
         return self.dist.ball(kn.cell, a) | self.dist.ball(kn.next_cell, a)
 
-    def why_not(self, i: int, c: Cell) -> str:
-        """'' when robot i was allowed to translate into c at this tick, else what forbade it."""
+    def why_not(self, i: int, c: Cell, skip: frozenset[int] = frozenset()) -> str:
+        """'' when robot i was allowed to translate into c at this tick, else what forbade it;
+        the robots in ``skip`` are left out (``fleet verify``: i's knowledge of them is unknown)."""
         if self.completeness == "strict":
-            missing = [j for j in self.roster if j != i and self.copies[i].get(j) != 1]
+            missing = [j for j in self.roster if j != i and j not in skip and self.copies[i].get(j) != 1]
             if missing:
                 return "incomplete inbox: " + ", ".join(
                     f"MR{j} x{self.copies[i].get(j, 0)}" for j in missing)
         for j in self.mem[i]:
+            if j in skip:
+                continue
             if self.in_reach(i, j, c):
                 return f"in the reach set of MR{j} (age {self.age(i, j)})"
             kn = self.mem[i][j]

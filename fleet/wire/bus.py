@@ -42,6 +42,8 @@ def add_connection_args(p: argparse.ArgumentParser, required: bool = True) -> No
                    help=f"router endpoint, e.g. tcp/127.0.0.1:7448 (repeatable){need}")
     g.add_argument("--prefix", help=f"key prefix of the run, e.g. asf/1a2b3c{need}")
     g.add_argument("--zenoh-config", metavar="FILE.json5", help="a Zenoh config file (JSON5)")
+    g.add_argument("--credentials", metavar="FILE.json",
+                   help="this component's Zenoh identity (usrpwd or TLS; fleet run and fleet certs write them)")
     g.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
                    help="keep trying to reach the router for this long (default 10 s)")
     g.add_argument("--log-level", default=os.environ.get("FLEET_LOG", "WARNING"),
@@ -105,7 +107,8 @@ def client_config(args: argparse.Namespace, mode: str = "client") -> zenoh.Confi
     """The component's Zenoh config from its options (endpoints validated, scouting off)."""
     for ep in args.connect or ():
         check_endpoint(ep, "--connect")
-    conf = make_config(mode, connect=args.connect or (), config_file=args.zenoh_config)
+    conf = make_config(mode, connect=args.connect or (), config_file=args.zenoh_config,
+                       credentials=getattr(args, "credentials", None))
     if args.connect_timeout < 0:
         raise UserError("--connect-timeout", "must be >= 0")
     conf.insert_json5("connect/timeout_ms", json.dumps(int(args.connect_timeout * 1000)))

@@ -1,21 +1,32 @@
 """The wire messages besides the robot packet: frozen dataclasses, one msgpack codec, a version.
 
-Every message encodes as a msgpack map ``{"v": SCHEMA_VERSION, "type": NAME, ...fields}``;
-:func:`decode` checks the version and the type and rebuilds the dataclass (tuples for lists).
-The robot packet itself is :class:`robot_agent.packet.Packet` with its own compact codec.
+Every message encodes as a msgpack map ``{"v": SCHEMA_VERSION, "type": NAME, ...fields}``.
+:func:`decode` assumes an adversary on the bus: a payload over :data:`MAX_MESSAGE_BYTES` is
+rejected unread, and the rest is decoded by msgspec against the dataclass annotations (a tagged
+union of typed structs built from them), so every field is checked in one C pass: ints are ints
+(never bools), tuples have their arity, cells are pairs of ints, strings are strings, the
+free-form dicts are string-keyed maps, and the floats that describe the world are finite.  Any
+failure is a :class:`MessageError` naming the message type and the field.  The robot packet
+itself is :class:`robot_agent.packet.Packet` with its own compact codec.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
-from typing import Any
+import math
+import re
+from dataclasses import MISSING, dataclass, fields
+from typing import Any, TypedDict, Union, get_type_hints
 
 import msgpack
+import msgspec
 
 SCHEMA_VERSION = 1
 
 
+MAX_MESSAGE_BYTES = 8 << 20  # the largest message: a long run's Summary (paths) or a big Delivery
+
+
 class MessageError(ValueError):
-    """Bytes that do not decode to a known message."""
+    """Bytes that do not decode to a known message (the text names the type and the field)."""
 
 
 @dataclass(frozen=True)
@@ -111,6 +122,21 @@ class Control:
     command: str  # 'stop'
 
 
+TICK_S_MIN, TICK_S_MAX = 0.01, 10.0  # the realtime tick periods a TickPeriod may carry (seconds)
+
+
+@dataclass(frozen=True)
+class TickPeriod:
+    """The realtime tick period ``tick_s`` (seconds, finite, within TICK_S_MIN..TICK_S_MAX).
+
+    On ``fleet/tick_s`` a request (the live view's ``run/tick_s``; ``tick``: the newest tick the
+    sender saw); on ``world/tick_s`` the world's answer: the period in force from tick ``tick``,
+    where it was installed (the relay's late-packet deadline follows it there)."""
+
+    tick: int
+    tick_s: float
+
+
 @dataclass(frozen=True)
 class Summary:
     summary: dict
@@ -164,15 +190,48 @@ class Status:
     min_distance_m: float = float("inf")
 
 
+@dataclass(frozen=True)
+class Rejoin:
+    """Robot -> world: a restarted (or reconnected) controller asks to rejoin (docs/semantics.md 3b).
+
+    ``nonce`` names the request: the world grants each one once, so a request repeated until the
+    robot sees itself rejoined never rejoins it twice."""
+
+    robot: int
+    nonce: int
+
+
+@dataclass(frozen=True)
+class Missed:
+    """World -> relay: tick ``tick`` goes on without these robots' packets (their command missed
+    it, they are gone, or the relay restarted); a row without a packet gets ``reason``."""
+
+    tick: int
+    robots: tuple[int, ...]
+    reason: str = "withheld"
+
+
+@dataclass(frozen=True)
+class Rejected:
+    """A component's authentication tally so far (fleet.wire.auth): messages rejected per reason,
+    and the identical copies the relay's duplication made (counted apart: not an attack)."""
+
+    component: str
+    tick: int
+    counts: dict[str, int]
+    duplicates: int = 0
+    final: bool = False  # the last tally of this process, put as it stops (the supervisor waits for it)
+
+
 # --- the codec ------------------------------------------------------------------------------
 
 MESSAGES: dict[str, type] = {c.__name__: c for c in
                              (Tick, Poses, Event, Status, Decision, Command, Withheld, Digest, Inbox,
-                              Delivery, NetemSet, NetemState, Control, Summary)}
+                              Delivery, NetemSet, NetemState, Control, Summary, Rejected,
+                              Rejoin, Missed, TickPeriod)}
 
 
 _FIELDS: dict[type, tuple[str, ...]] = {}
-_DICT_TYPES = {"NetemSet", "NetemState", "Summary"}  # free-form dict fields keep their lists
 
 
 def _names(cls: type) -> tuple[str, ...]:
@@ -180,12 +239,6 @@ def _names(cls: type) -> tuple[str, ...]:
     if names is None:
         names = _FIELDS[cls] = tuple(f.name for f in fields(cls))
     return names
-
-
-def _tuplify(v: Any) -> Any:
-    if isinstance(v, list):
-        return tuple(_tuplify(x) for x in v)
-    return v
 
 
 def to_wire(msg: Any) -> dict:
@@ -204,26 +257,194 @@ def encode(msg: Any) -> bytes:
     return msgpack.packb(to_wire(msg), use_bin_type=True)
 
 
+# --- typed decoding -------------------------------------------------------------------------
+
+class _LinkSettings(TypedDict, total=False):
+    """One link's loss settings as ``LinkSpec.to_dict`` writes them."""
+
+    drop: float
+    ge: Union[list[float], None]
+    delay_s: float
+    jitter_s: float
+    duplicate: float
+
+
+class _NetemSettings(TypedDict, total=False):
+    """``LossNetwork.describe()``: the default link and the per-link (``"S:R"``) overrides."""
+
+    default: _LinkSettings
+    links: dict[str, _LinkSettings]
+
+
+_SPEC = dict[str, Union[float, list[float], None]]  # a NetemSet's fields (unknown names kept:
+                                                     # netem.settings names them in its error)
+# Where the dataclass annotation is looser than what the wire must hold.
+_WIRE_TYPES: dict[str, dict[str, Any]] = {
+    "Delivery": {"links": tuple[tuple[int, int, int, str, int], ...]},
+    "NetemSet": {"spec": _SPEC},
+    "NetemState": {"settings": _NetemSettings},
+    "Summary": {"summary": dict[str, Any]},
+}
+_LEGACY_DELIVERY = {"links": tuple[tuple[int, int, int, str], ...]}  # older recordings: no late
+
+
+def _wire_struct(cls: type, overrides: dict[str, Any]) -> type:
+    """A msgspec struct with ``cls``'s fields and annotations plus ``v``, tagged ``type``."""
+    hints = get_type_hints(cls)
+    spec: list[tuple] = [("v", int)]
+    for f in fields(cls):
+        tp = overrides.get(f.name, hints[f.name])
+        spec.append((f.name, tp) if f.default is MISSING else (f.name, tp, f.default))
+    return msgspec.defstruct(f"{cls.__name__}Wire", spec, kw_only=True, tag_field="type",
+                             tag=cls.__name__)
+
+
+_WIRE: dict[type, type] = {_wire_struct(c, _WIRE_TYPES.get(n, {})): c for n, c in MESSAGES.items()}
+_UNION = Union[tuple(_WIRE)]  # type: ignore[valid-type]
+_LEGACY = _wire_struct(Delivery, _LEGACY_DELIVERY)
+_WIRE[_LEGACY] = Delivery
+
+
+class _Head(msgspec.Struct):
+    """Only the version and the type of a map (to explain a rejection)."""
+
+    v: Any = None
+    type: Any = None
+
+
+def _no_ext(code: int, data: memoryview) -> Any:
+    raise ValueError(f"msgpack extension type {code} is not allowed")
+
+
+_DECODER = msgspec.msgpack.Decoder(_UNION, ext_hook=_no_ext)
+_HEAD = msgspec.msgpack.Decoder(_Head, ext_hook=_no_ext)
+_LEGACY_DECODER = msgspec.msgpack.Decoder(_LEGACY, ext_hook=_no_ext)
+_NOT_PARSED = (msgspec.DecodeError, ValueError, RecursionError)  # garbage, ext, too deep
+
+
 def decode(data: bytes) -> Any:
-    """Bytes -> message dataclass; raises MessageError on a bad version, type or field."""
+    """Bytes -> message dataclass; raises MessageError on oversized or malformed bytes, a bad
+    version or type, or a field of the wrong type (named in the message)."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise MessageError(f"not bytes but {type(data).__name__}")
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise MessageError(f"oversized: {len(data)} bytes, the limit is {MAX_MESSAGE_BYTES}")
     try:
-        m = msgpack.unpackb(data, raw=False, strict_map_key=False, use_list=False)
-    except Exception as exc:
+        return _build(_DECODER.decode(data))
+    except msgspec.ValidationError as exc:
+        err = exc
+    except _NOT_PARSED as exc:
         raise MessageError(f"not msgpack: {exc}") from None
-    if isinstance(m, dict) and m.get("type") in _DICT_TYPES:
-        m = msgpack.unpackb(data, raw=False, strict_map_key=False)  # dict fields keep lists
-    return from_wire(m)
+    try:
+        head = _HEAD.decode(data)
+    except msgspec.ValidationError:
+        raise MessageError("not a message: expected a msgpack map") from None
+    except _NOT_PARSED as exc:
+        raise MessageError(f"not a message: {exc}") from None
+    return _rejected(head.v, head.type, err, lambda: _LEGACY_DECODER.decode(data))
 
 
 def from_wire(m: Any) -> Any:
-    """A decoded map -> message dataclass (lists become tuples except in free-form dicts)."""
-    if not isinstance(m, dict) or m.get("v") != SCHEMA_VERSION:
-        raise MessageError(f"unknown schema version {m.get('v') if isinstance(m, dict) else None!r}")
-    cls = MESSAGES.get(m.get("type"))
-    if cls is None:
-        raise MessageError(f"unknown message type {m.get('type')!r}")
-    free = cls.__name__ in _DICT_TYPES
+    """A decoded map -> message dataclass, with the checks of :func:`decode`."""
     try:
-        return cls(**{k: (m[k] if free else _tuplify(m[k])) for k in _names(cls) if k in m})
-    except TypeError as exc:
-        raise MessageError(f"{cls.__name__}: {exc}") from None
+        return _build(msgspec.convert(m, _UNION))
+    except msgspec.ValidationError as exc:
+        head = m if isinstance(m, dict) else {}
+        return _rejected(head.get("v"), head.get("type"), exc, lambda: msgspec.convert(m, _LEGACY))
+    except RecursionError:
+        raise MessageError("not a message: nested too deeply") from None
+
+
+def _rejected(v: Any, name: Any, exc: msgspec.ValidationError, legacy: Any) -> Any:
+    """Why a map is not a message: the version, the type or the field (a 4-column Delivery of an
+    older recording still decodes, through ``legacy``)."""
+    if v != SCHEMA_VERSION or isinstance(v, bool):
+        raise MessageError(f"unknown schema version {v!r}")
+    if not isinstance(name, str) or name not in MESSAGES:
+        raise MessageError(f"unknown message type {name!r}")
+    if name == "Delivery":
+        try:
+            return _build(legacy())
+        except (msgspec.ValidationError, RecursionError):
+            pass
+    raise MessageError(f"{name}: {_field_text(exc)}")
+
+
+_AT = re.compile(r"^(.*?) - at `(key` in `)?\$\.?(.*)`$")
+_MISSING_FIELD = re.compile(r"^Object missing required field `(.*)`")
+
+
+def _field_text(exc: msgspec.ValidationError) -> str:
+    """msgspec's "Expected `int`, got `str` - at `$.tick`" as "field 'tick': expected `int`, ..."."""
+    text = str(exc)
+    m = _MISSING_FIELD.match(text)
+    if m:
+        return f"field {m.group(1)!r} missing"
+    m = _AT.match(text)
+    if m:
+        what, key, path = m.groups()
+        return f"field {path!r}{' (a key)' if key else ''}: {what[:1].lower()}{what[1:]}"
+    return text
+
+
+def _build(wire: Any) -> Any:
+    """The dataclass of a decoded wire struct, after the checks its annotations cannot say."""
+    cls = _WIRE[type(wire)]
+    if wire.v != SCHEMA_VERSION:
+        raise MessageError(f"unknown schema version {wire.v!r}")
+    msg = cls(*msgspec.structs.astuple(wire)[1:])
+    check = _CHECKS.get(cls)
+    if check is not None:
+        check(msg)
+    return msg
+
+
+# --- what the annotations cannot say: the floats that describe the world are finite ---------
+
+def _finite(name: str, field: str, *values: float) -> None:
+    for x in values:
+        if not math.isfinite(x):
+            raise MessageError(f"{name}: field {field!r}: not a finite number: {x!r}")
+
+
+def _check_poses(m: Poses) -> None:
+    _finite("Poses", "sim_time", m.sim_time)
+    isfinite = math.isfinite
+    for i, r in enumerate(m.poses):
+        if not (isfinite(r[1]) and isfinite(r[2]) and isfinite(r[3])):
+            raise MessageError(f"Poses: field 'poses[{i}]': not a finite pose {r[1:4]!r}")
+
+
+def _check_tick(m: Tick) -> None:
+    _finite("Tick", "sim_time", m.sim_time)
+
+
+def _check_status(m: Status) -> None:
+    if math.isnan(m.min_distance_m):  # inf: no two robots yet
+        raise MessageError("Status: field 'min_distance_m': not a number")
+
+
+def _check_link(name: str, field: str, d: dict) -> None:
+    for k, x in d.items():
+        _finite(name, f"{field}.{k}", *(x if isinstance(x, list) else () if x is None else (x,)))
+
+
+def _check_netem_set(m: NetemSet) -> None:
+    _check_link("NetemSet", "spec", m.spec)
+
+
+def _check_netem_state(m: NetemState) -> None:
+    _check_link("NetemState", "settings.default", m.settings.get("default", {}))
+    for link, d in m.settings.get("links", {}).items():
+        _check_link("NetemState", f"settings.links.{link}", d)
+
+
+def _check_tick_period(m: TickPeriod) -> None:
+    _finite("TickPeriod", "tick_s", m.tick_s)
+    if not TICK_S_MIN <= m.tick_s <= TICK_S_MAX:
+        raise MessageError(f"TickPeriod: field 'tick_s': {m.tick_s!r} s is outside {TICK_S_MIN:g}..{TICK_S_MAX:g} s")
+
+
+_CHECKS: dict[type, Any] = {Poses: _check_poses, Tick: _check_tick, Status: _check_status,
+                            NetemSet: _check_netem_set, NetemState: _check_netem_state,
+                            TickPeriod: _check_tick_period}

@@ -3,6 +3,11 @@
 Defaults follow the project's rules: explicit ``tcp/127.0.0.1:PORT`` endpoints, multicast and
 gossip scouting off, so a fleet never talks to anything it was not told about.  For multi-machine
 fleets a Zenoh JSON5 config file can be given; the explicit endpoints are applied on top of it.
+
+A component's Zenoh identity comes from its *credentials file* (``--credentials FILE``, JSON,
+owner-only): usrpwd (``user``, ``password``; a router's ``dictionary_file``) or mutual TLS
+(``root_ca_certificate``, ``certificate``, ``private_key``; relative paths are relative to the
+file).  ``fleet run`` writes one per component; ``fleet certs`` writes one per certificate.
 """
 from __future__ import annotations
 
@@ -37,8 +42,9 @@ def check_endpoint(ep: str, option: str = "--connect") -> str:
 
 
 def make_config(mode: str = "client", connect: Sequence[str] = (), listen: Sequence[str] = (),
-                config_file: str | None = None) -> zenoh.Config:
-    """A Zenoh config: ``mode`` 'router', 'peer' or 'client', explicit endpoints, scouting off."""
+                config_file: str | None = None, credentials: str | None = None) -> zenoh.Config:
+    """A Zenoh config: ``mode`` 'router', 'peer' or 'client', explicit endpoints, scouting off,
+    and the identity of ``credentials`` (a credentials file, see the module docstring)."""
     if config_file:
         if not Path(config_file).exists():
             raise UserError("--zenoh-config", f"{config_file}: no such file")
@@ -55,10 +61,82 @@ def make_config(mode: str = "client", connect: Sequence[str] = (), listen: Seque
         conf.insert_json5("listen/endpoints", json.dumps([check_endpoint(e, "--listen") for e in listen]))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
+    if credentials:
+        apply_credentials(conf, load_credentials(credentials), listening=mode == "router")
     return conf
 
 
 def open_session(mode: str = "client", connect: Sequence[str] = (), listen: Sequence[str] = (),
-                 config_file: str | None = None) -> zenoh.Session:
+                 config_file: str | None = None, credentials: str | None = None) -> zenoh.Session:
     """Open a session; the caller must ``close()`` it (an unclosed session keeps Python alive)."""
-    return zenoh.open(make_config(mode, connect, listen, config_file))
+    return zenoh.open(make_config(mode, connect, listen, config_file, credentials))
+
+
+# --- credentials files ----------------------------------------------------------------------
+CREDENTIALS_VERSION = 1
+MAX_CREDENTIALS_BYTES = 64 << 10
+TLS_FILES = ("root_ca_certificate", "certificate", "private_key")
+
+
+def load_credentials(path: str, option: str = "--credentials") -> dict:
+    """Read a credentials file: ``{"v": 1, "name": ..., "usrpwd": {...}}`` or ``"tls": {...}``.
+
+    TLS paths come back absolute (resolved against the file's directory) and must exist.
+    UserError naming ``option`` and the file on anything else (exit 2).
+    """
+    p = Path(path)
+    try:
+        if p.stat().st_size > MAX_CREDENTIALS_BYTES:
+            raise UserError(option, f"{path}: larger than {MAX_CREDENTIALS_BYTES} bytes")
+        doc = json.loads(p.read_bytes().decode("utf-8"))
+    except OSError as exc:
+        raise UserError(option, f"{path}: cannot read the credentials: {exc.strerror}") from None
+    except (UnicodeDecodeError, ValueError):
+        raise UserError(option, f"{path}: not a credentials file (JSON)") from None
+    if not isinstance(doc, dict) or doc.get("v") != CREDENTIALS_VERSION:
+        raise UserError(option, f"{path}: credentials version {doc.get('v') if isinstance(doc, dict) else None!r}, "
+                                f"expected {CREDENTIALS_VERSION}")
+    if isinstance(doc.get("usrpwd"), dict):
+        return {"name": str(doc.get("name", "")), "usrpwd": _usrpwd(doc["usrpwd"], path, option, p.parent)}
+    if isinstance(doc.get("tls"), dict):
+        return {"name": str(doc.get("name", "")), "tls": _tls_paths(doc["tls"], path, option, p.parent)}
+    raise UserError(option, f"{path}: give a 'usrpwd' or a 'tls' object")
+
+
+def _usrpwd(d: dict, path: str, option: str, base: Path) -> dict:
+    out = {k: d[k] for k in ("user", "password") if isinstance(d.get(k), str) and d[k]}
+    if "dictionary_file" in d:
+        out["dictionary_file"] = _existing(d["dictionary_file"], "dictionary_file", path, option, base)
+    if set(out) & {"user", "password"} not in (set(), {"user", "password"}) or not out:
+        raise UserError(option, f"{path}: usrpwd needs both 'user' and 'password' (or a 'dictionary_file')")
+    return out
+
+
+def _tls_paths(d: dict, path: str, option: str, base: Path) -> dict:
+    return {k: _existing(d.get(k), k, path, option, base) for k in TLS_FILES}
+
+
+def _existing(v, field: str, path: str, option: str, base: Path) -> str:
+    if not isinstance(v, str) or not v:
+        raise UserError(option, f"{path}: field {field!r} must name a file")
+    f = (base / v).resolve()
+    if not f.is_file():
+        raise UserError(option, f"{path}: {field} {f}: no such file")
+    return str(f)
+
+
+def apply_credentials(conf: zenoh.Config, cred: dict, listening: bool = False) -> None:
+    """Put the identity of ``cred`` (from :func:`load_credentials`) into ``conf``.
+
+    TLS is mutual: the same certificate proves this side when it connects and, for a router
+    (``listening``), when it accepts.
+    """
+    if "usrpwd" in cred:
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(cred["usrpwd"]))
+        return
+    tls = cred["tls"]
+    link = {"root_ca_certificate": tls["root_ca_certificate"], "enable_mtls": True,
+            "connect_certificate": tls["certificate"], "connect_private_key": tls["private_key"]}
+    if listening:
+        link.update(listen_certificate=tls["certificate"], listen_private_key=tls["private_key"])
+    conf.insert_json5("transport/link/tls", json.dumps(link))

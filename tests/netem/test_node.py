@@ -203,3 +203,37 @@ def test_the_relay_core_imports_no_io_clock_or_threads() -> None:
     names |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
     bad = {"zenoh", "time", "threading", "logging", "queue", "fleet.wire.bus", "socket", "os"}
     assert not {m for m in names if m in bad or m.split(".")[0] in bad}
+
+
+
+def _period(k: int, s: float) -> Received:
+    return Received(Source.TICK_PERIOD, protocol.encode(protocol.TickPeriod(k, s)), keys.TICK_PERIOD)
+
+
+def _tick(k: int) -> Received:
+    return Received(Source.TICK, protocol.encode(protocol.Tick(k)))
+
+
+@pytest.mark.parametrize("period_first", [True, False], ids=["period-first", "tick-first"])
+def test_realtime_the_late_deadline_follows_the_worlds_tick_period(period_first: bool) -> None:
+    """The world's TickPeriod(k, s) (run/tick_s) sets the late-packet deadline from tick k on,
+    whichever of it and Tick(k) comes first (two keys): a 0.3 s delay is on time on 1 s ticks and
+    one tick late on 0.2 s ticks."""
+    node = RelayNode(ROSTER, LossNetwork(1, LinkSpec(0.0, None, 0.3, 0.0, 0.0), deadline_s=1.0), True)
+    assert node.subscriptions()[keys.TICK_PERIOD] is Source.TICK_PERIOD
+    node.handle(_tick(0), 10.0)
+    if period_first:
+        node.handle(_period(1, 0.2), 10.4)  # announced for tick 1: tick 0 keeps its 1 s deadline
+        assert node.net.deadline_s == 1.0
+    node.handle(sent(1, 0), 10.5)
+    out = node.handle(_tick(1), 11.0)
+    if not period_first:
+        assert node.net.deadline_s == 1.0
+        node.handle(_period(1, 0.2), 11.01)  # tick 1 has begun: in force at once
+    assert node.net.deadline_s == 0.2
+    (d0,) = of(out, protocol.Delivery)
+    assert [(r[2], r[3], r[4]) for r in d0.links if r[0] == 1] == [(1, "", 0), (1, "", 0)]
+    node.handle(sent(1, 1), 11.05)
+    (d1,) = of(node.handle(_tick(2), 11.2), protocol.Delivery)
+    assert d1.tick == 1 and [(r[2], r[3], r[4]) for r in d1.links if r[0] == 1] == [(0, "late", 1)] * 2
+    assert "late-packet deadline 0.2 s" in " ".join(line.text for line in node.take_log())

@@ -1,23 +1,19 @@
-"""The derived Foxglove channels: well-known schema names, valid JSON against the schema stored in
-the file, and contents that follow the raw messages (robots at their poses, blocked cells).
+"""The derived Foxglove channels: well-known schema names, the SDK's own schemas stored in the file,
+valid messages, and contents that follow the raw messages (robots at their poses, blocked cells).
 
-The schemas in ``recordings.foxglove`` are the project's own copy, so checking messages against them
-alone proves nothing about Foxglove.  The authority here is the ``foxglove-sdk`` package (test
-extra): its message classes (``foxglove.messages.SceneUpdate`` ...) carry no JSON schema, but
-``get_schema()`` returns the type's protobuf ``FileDescriptorSet`` (encoding ``protobuf``), from
-which Foxglove's JSON schemas are generated too.  The tests below decode that descriptor, build the
-JSON schema of each type from it (snake_case field names, ``time``/``duration`` as ``{sec, nsec}``,
-enums as integer constants, every field required, as in Foxglove's published
-``schemas/jsonschema``) plus ``additionalProperties: false`` (Foxglove silently ignores an unknown
-field, which is exactly the divergence to catch), and check (1) the project's schemas against it,
-(2) every recorded message against it with ``jsonschema``, and (3) every recorded message through
-the SDK's own constructors (which reject unknown fields and wrong types), encoding it with the SDK
-and decoding the protobuf back to the same JSON value.
+The authority is the ``foxglove-sdk`` package: its message classes (``foxglove.messages.SceneUpdate``
+...) carry no JSON schema, but ``get_schema()`` returns the type's protobuf ``FileDescriptorSet``,
+from which the recorded JSON schemas are generated (``recordings.live.schemas``).  The tests check
+(1) that the file stores exactly those schemas, and that every field they name is a keyword of the
+SDK's constructor; (2) every recorded message with ``jsonschema`` against them plus
+``additionalProperties: false`` (Foxglove silently ignores an unknown field, which is exactly the
+divergence to catch); (3) every recorded message through the SDK's own constructors (which reject
+unknown fields and wrong types), encoding it with the SDK and decoding the protobuf back to the
+same JSON value; and that each check bites on a mutated message.
 """
 from __future__ import annotations
 
 import base64
-import copy
 import json
 import struct
 from dataclasses import dataclass
@@ -26,7 +22,10 @@ from typing import Any
 import pytest
 
 from fleet.wire import keys, protocol
-from recordings.foxglove import SCENE_UPDATE, SCHEMAS, TOPIC_SCHEMAS
+from recordings.foxglove import SCENE_UPDATE, TOPIC_SCHEMAS
+from recordings.live.schemas import WELL_KNOWN as _WKT
+from recordings.live.schemas import Descriptors, Field, json_schema, wire_fields as _wire
+from recordings.live.schemas import _varint as _varint_of
 from recordings.model import load
 from recordings.reader import scan
 
@@ -56,130 +55,29 @@ def test_every_message_validates_against_its_schema(n4_beta):
     assert n > 0
 
 
-# --- the SDK's schemas: a minimal protobuf reader for its FileDescriptorSet -------------------
+# --- the SDK's schemas: its descriptors, and protobuf bytes back to JSON --------------------------
 
-def _varint(buf: bytes, i: int) -> tuple[int, int]:
-    v = shift = 0
-    while True:
-        b = buf[i]
-        i += 1
-        v |= (b & 0x7F) << shift
-        shift += 7
-        if not b & 0x80:
-            return v, i
-
-
-def _wire(buf: bytes):
-    """(field number, wire type, value) of every field of one protobuf message."""
-    i = 0
-    while i < len(buf):
-        key, i = _varint(buf, i)
-        no, wt = key >> 3, key & 7
-        if wt == 0:
-            v, i = _varint(buf, i)
-        elif wt == 1:
-            v, i = buf[i:i + 8], i + 8
-        elif wt == 5:
-            v, i = buf[i:i + 4], i + 4
-        elif wt == 2:
-            n, i = _varint(buf, i)
-            v, i = buf[i:i + n], i + n
-        else:
-            raise ValueError(f"wire type {wt}")
-        yield no, wt, v
-
-
-@dataclass(frozen=True)
-class _Field:
-    name: str
-    number: int
-    repeated: bool
-    type: int  # FieldDescriptorProto.Type
-    type_name: str  # full name of a message or enum type, without the leading dot
-
-
-_MESSAGE, _ENUM = 11, 14
+_MESSAGE, _ENUM = 11, 14  # FieldDescriptorProto.Type
 _DOUBLE, _FLOAT, _BOOL, _STRING, _BYTES = 1, 2, 8, 9, 12
-_UNSIGNED = {4, 6, 7, 13}  # uint64, fixed64, fixed32, uint32
-_SIGNED = {3, 5, 15, 16, 17, 18}  # int64, int32, sfixed32, sfixed64, sint32, sint64
-_WKT = {"google.protobuf.Timestamp": "time", "google.protobuf.Duration": "duration"}
+_Field = Field
+_varint = _varint_of
 
 
-@dataclass
-class _Descriptors:
-    messages: dict[str, dict[str, _Field]]
-    enums: dict[str, dict[str, int]]
+def _strict(schema: dict[str, Any]) -> dict[str, Any]:
+    """``schema`` with ``additionalProperties: false`` on every object (Foxglove silently ignores an
+    unknown field, which is exactly the divergence to catch)."""
+    if isinstance(schema, dict):
+        out = {k: _strict(v) for k, v in schema.items()}
+        if out.get("type") == "object" and "properties" in out:
+            out["additionalProperties"] = False
+        return out
+    if isinstance(schema, list):
+        return [_strict(v) for v in schema]
+    return schema
 
-    @staticmethod
-    def parse(data: bytes) -> "_Descriptors":
-        d = _Descriptors({}, {})
 
-        def enum(prefix: str, buf: bytes) -> None:
-            name, values = "", {}
-            for no, _, v in _wire(buf):
-                if no == 1:
-                    name = v.decode()
-                elif no == 2:
-                    f = {n: x for n, _, x in _wire(v)}
-                    values[f[1].decode()] = f.get(2, 0) - (1 << 64 if f.get(2, 0) >= 1 << 63 else 0)
-            d.enums[f"{prefix}.{name}"] = values
-
-        def message(prefix: str, buf: bytes) -> None:
-            full = prefix + "." + next(v.decode() for no, _, v in _wire(buf) if no == 1)
-            fields: dict[str, _Field] = {}
-            for no, _, v in _wire(buf):
-                if no == 2:
-                    f = {n: x for n, _, x in _wire(v)}
-                    fields[f[1].decode()] = _Field(f[1].decode(), f[3], f.get(4) == 3, f[5],
-                                                   f.get(6, b"").decode().lstrip("."))
-                elif no == 3:
-                    message(full, v)
-                elif no == 4:
-                    enum(full, v)
-            d.messages[full] = fields
-
-        for no, _, file in _wire(data):
-            if no == 1:
-                parts = list(_wire(file))
-                package = next((v.decode() for n, _, v in parts if n == 2), "")
-                for n, _, v in parts:
-                    if n == 4:
-                        message(package, v)
-                    elif n == 5:
-                        enum(package, v)
-        return d
-
-    # JSON schema, as Foxglove's generator writes it (plus additionalProperties: false).
-    def json_schema(self, full: str) -> dict[str, Any]:
-        props = {f.name: self._field_schema(f) for f in self.messages[full].values()}
-        return {"title": full, "type": "object", "properties": props, "required": list(props),
-                "additionalProperties": False}
-
-    def _field_schema(self, f: _Field) -> dict[str, Any]:
-        if f.type == _MESSAGE and f.type_name in _WKT:
-            title = _WKT[f.type_name]
-            sec = {"type": "integer", "minimum": 0} if title == "time" else {"type": "integer"}
-            s = {"type": "object", "title": title, "required": ["sec", "nsec"], "additionalProperties": False,
-                 "properties": {"sec": sec, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
-        elif f.type == _MESSAGE:
-            s = self.json_schema(f.type_name)
-        elif f.type == _ENUM:
-            s = {"title": f.type_name, "oneOf": [{"title": k, "const": v} for k, v in self.enums[f.type_name].items()]}
-        elif f.type in (_DOUBLE, _FLOAT):
-            s = {"type": "number"}
-        elif f.type in _UNSIGNED:
-            s = {"type": "integer", "minimum": 0}
-        elif f.type in _SIGNED:
-            s = {"type": "integer"}
-        elif f.type == _BOOL:
-            s = {"type": "boolean"}
-        elif f.type == _STRING:
-            s = {"type": "string"}
-        elif f.type == _BYTES:
-            s = {"type": "string", "contentEncoding": "base64"}
-        else:
-            raise ValueError(f"field type {f.type} of {f.name}")
-        return {"type": "array", "items": s} if f.repeated else s
+class _Descriptors(Descriptors):
+    """The product's descriptor reader (recordings.live.schemas) plus a protobuf decoder."""
 
     # Protobuf bytes (as the SDK encodes them) back to the JSON value.
     def decode(self, full: str, buf: bytes) -> dict[str, Any]:
@@ -241,7 +139,7 @@ def sdk():
     """``foxglove.messages`` and the decoded descriptors of every schema the project writes."""
     fm = pytest.importorskip("foxglove.messages", reason="needs foxglove-sdk (the test extra)")
     descriptors = {}
-    for name in SCHEMAS:
+    for name in sorted(set(TOPIC_SCHEMAS.values())):
         s = getattr(fm, name.split(".")[-1]).get_schema()
         assert (s.name, s.encoding) == (name, "protobuf")
         descriptors[name] = _Descriptors.parse(bytes(s.data))
@@ -290,57 +188,50 @@ def _sdk_problems(fm, d: _Descriptors, name: str, msg: dict[str, Any]) -> str | 
     return None if back == msg else "the SDK's encoding decodes to a different message"
 
 
-def _divergences(ours: dict[str, Any], theirs: dict[str, Any], path: str = "") -> list[str]:
-    """Where the project's schema ``ours`` says something the SDK's schema ``theirs`` does not."""
-    if ours == {"type": "object"}:  # placeholder for a primitive list the project leaves empty
-        return [] if theirs.get("type") == "object" else [f"{path}: not an object in the SDK"]
-    if "oneOf" in ours or "oneOf" in theirs:
-        a, b = ({(o.get("title"), o.get("const")) for o in s.get("oneOf", [])} for s in (ours, theirs))
-        return [] if a == b else [f"{path}: enum {sorted(a)} != {sorted(b)}"]
-    out = [f"{path}: {k} {ours.get(k)!r} != {theirs.get(k)!r}" for k in ("type", "minimum", "maximum")
-           if ours.get(k) != theirs.get(k)]
-    if ours.get("type") == "object":
-        if ours.get("title") != theirs.get("title"):
-            out.append(f"{path}: title {ours.get('title')!r} != {theirs.get('title')!r}")
-        props = theirs.get("properties", {})
-        for k, sub in ours.get("properties", {}).items():
-            if k not in props:
-                out.append(f"{path}.{k}: no such field in {theirs.get('title')}")
-            else:
-                out += _divergences(sub, props[k], f"{path}.{k}")
-        out += [f"{path}: required {k!r} is no field" for k in ours.get("required", []) if k not in props]
-    if ours.get("type") == "array":
-        out += _divergences(ours["items"], theirs.get("items", {}), f"{path}[]")
-    return out
-
-
 def _foxglove_messages(c) -> list[tuple[str, dict[str, Any]]]:
     names = {cid: c.schemas[ch.schema_id].name for cid, ch in c.channels.items() if ch.schema_id}
     return [(names[m.channel_id], json.loads(m.data)) for m in c.messages if m.channel_id in names]
 
 
-def test_the_project_schemas_match_the_sdk(sdk):
+def test_the_recorded_schemas_are_the_sdks(n4_beta, sdk):
     fm, descriptors = sdk
-    for name, ours in SCHEMAS.items():
-        assert _divergences(ours, descriptors[name].json_schema(name), name) == []
-        assert getattr(fm, name.split(".")[-1]).__doc__.startswith(ours["description"])
-    # The check bites: a renamed field, a changed type, a changed enum constant.
-    bad = copy.deepcopy(SCHEMAS[SCENE_UPDATE])
-    arrow = bad["properties"]["entities"]["items"]["properties"]["arrows"]["items"]
-    arrow["properties"]["shaft_len"] = arrow["properties"].pop("shaft_length")
-    line = bad["properties"]["entities"]["items"]["properties"]["lines"]["items"]["properties"]
-    line["thickness"] = {"type": "integer"}
-    line["type"]["oneOf"][0]["const"] = 3
-    problems = "\n".join(_divergences(bad, descriptors[SCENE_UPDATE].json_schema(SCENE_UPDATE), SCENE_UPDATE))
-    assert "shaft_len: no such field" in problems and "thickness: type" in problems and "type: enum" in problems
+    c = scan(n4_beta)
+    for ch in c.channels.values():
+        if ch.topic.startswith("foxglove/"):
+            s = c.schemas[ch.schema_id]
+            recorded = json.loads(s.data)
+            assert recorded == json_schema(s.name) == {"description": recorded["description"],
+                                                       **descriptors[s.name].json_schema(s.name)}
+            assert getattr(fm, s.name.split(".")[-1]).__doc__.strip().startswith(recorded["description"])
+
+
+def test_the_schema_fields_are_the_sdk_constructors(sdk):
+    """Every field the generated schemas name is a keyword of the SDK's constructor, and a name the
+    SDK does not know is rejected by it (so the schemas cannot invent a field)."""
+    fm, descriptors = sdk
+    checked = 0
+    for d in descriptors.values():
+        for full, fields in d.messages.items():
+            if not full.startswith("foxglove.") or full.count(".") > 1:
+                continue
+            cls = getattr(fm, full.split(".")[-1])
+            for name, f in fields.items():
+                plain = {_DOUBLE: 0.0, _FLOAT: 0.0, _BOOL: False, _STRING: "", _BYTES: b""}.get(f.type, 0)
+                value = [] if f.repeated else None if f.type == _MESSAGE else plain
+                value = _sdk_value(fm, d, f, 0) if f.type == _ENUM and not f.repeated else value
+                cls(**{name: value})
+                checked += 1
+            with pytest.raises(TypeError):
+                cls(shaft_len=None)
+    assert checked > 50
 
 
 def test_every_message_is_valid_for_the_sdk(n4_beta, sdk):
     jsonschema = pytest.importorskip("jsonschema")
     fm, descriptors = sdk
-    validators = {name: jsonschema.Draft7Validator(d.json_schema(name)) for name, d in descriptors.items()}
+    validators = {name: jsonschema.Draft7Validator(_strict(d.json_schema(name))) for name, d in descriptors.items()}
     msgs = _foxglove_messages(scan(n4_beta))
-    assert {name for name, _ in msgs} == set(SCHEMAS)
+    assert {name for name, _ in msgs} == set(TOPIC_SCHEMAS.values())
     for name, msg in msgs:
         validators[name].validate(msg)
         assert _sdk_problems(fm, descriptors[name], name, msg) is None, msg
@@ -360,10 +251,10 @@ def test_a_diverging_message_is_caught(n4_beta, sdk, mutate):
     d = descriptors[SCENE_UPDATE]
     msg = next(m for name, m in _foxglove_messages(scan(n4_beta))
                if name == SCENE_UPDATE and m["entities"] and m["entities"][0]["arrows"])
-    assert jsonschema.Draft7Validator(d.json_schema(SCENE_UPDATE)).is_valid(msg)
+    assert jsonschema.Draft7Validator(_strict(d.json_schema(SCENE_UPDATE))).is_valid(msg)
     assert _sdk_problems(fm, d, SCENE_UPDATE, msg) is None
     mutate(msg)
-    assert not jsonschema.Draft7Validator(d.json_schema(SCENE_UPDATE)).is_valid(msg)
+    assert not jsonschema.Draft7Validator(_strict(d.json_schema(SCENE_UPDATE))).is_valid(msg)
     assert _sdk_problems(fm, d, SCENE_UPDATE, msg) is not None
 
 

@@ -179,3 +179,34 @@ def test_the_driver_puts_what_the_node_decides_and_returns_its_summary(world_nod
     assert summary["end"] == "stopped" and summary["ticks"] == 0
     assert [k for k, _ in bus.puts] == [keys.SUMMARY, keys.CONTROL]
     assert bus.of(protocol.Summary)[0].summary == summary
+
+
+def test_a_realtime_tick_period_is_installed_at_the_next_tick_boundary(world_node) -> None:
+    """run/tick_s: a TickPeriod request is staged, and from the next Tick on the period (and the
+    command deadline half-way through it) is the new one; the world says so, and the summary."""
+    h = world_node("paper-n3", realtime=True, tick_s=1.0)
+    h.go_live()
+    assert h.msg("TICK_PERIOD", protocol.TickPeriod(0, 0.25)) == []  # staged: tick 0 keeps 1 s
+    h.decide(0)
+    h.send(Wake(), at=0.5)
+    assert h.node.next_deadline() == 1.0  # tick 0 still lasts the old period
+    out = h.send(Wake(), at=1.0)
+    assert [(k, m) for k, m in out] == [(keys.TICK_PERIOD, protocol.TickPeriod(1, 0.25)),
+                                        (keys.TICK, protocol.Tick(1, 1.0))]
+    assert h.node.next_deadline() == 1.125  # tick 1's command deadline: half of 0.25 s
+    h.decide(1)
+    h.send(Wake(), at=1.125)
+    assert h.node.next_deadline() == 1.25
+    assert [m.tick for _, m in h.send(Wake(), at=1.25) if isinstance(m, protocol.Tick)] == [2]
+    h.send(Shutdown(), at=1.3)
+    assert h.node.summary["tick_periods"] == [[0, 1.0], [1, 0.25]] and h.node.summary["tick_s"] == 1.0
+
+
+def test_a_tick_period_for_a_lock_step_run_is_counted_and_dropped(world_node) -> None:
+    h = world_node("paper-n3")
+    h.go_live()
+    h.msg("TICK_PERIOD", protocol.TickPeriod(0, 0.25))
+    h.decide(0)
+    h.all_delivered(0)
+    assert not h.of(protocol.TickPeriod) and h.node.tick_s == 1.0
+    assert h.node.bad.counts["tick period in lock-step"] == 1

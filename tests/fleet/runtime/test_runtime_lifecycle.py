@@ -16,6 +16,7 @@ import time
 import pytest
 from tap import Tap, alive_pids, children_of, fleet_argv, new_prefix, processes_mentioning
 
+from fleet.runtime.pki import CertPlan, component_names, make_certs
 from fleet.wire import protocol
 from fleet.wire.zconfig import free_port
 from robot_agent.abstraction import Input
@@ -26,9 +27,16 @@ GUARD_S = 60.0
 def start_run(tmp, prefix: str, endpoint: str, *args: str) -> subprocess.Popen:
     # the supervisor keeps its log directory when a child fails or when it is killed: in tmp
     env = dict(os.environ, TMPDIR=str(tmp))
+    make_certs(tmp / "certs", CertPlan(("router",), component_names(3)))  # a locked-down bus (mTLS)
     return subprocess.Popen(fleet_argv("run", "--scenario", "paper-n3", "--world", "kinematic",
-                                       "--listen", endpoint, "--prefix", prefix, "--json", *args),
+                                       "--listen", endpoint, "--prefix", prefix, "--json",
+                                       "--tls-dir", str(tmp / "certs"), *args),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def cli_tap(tmp, endpoint: str, prefix: str) -> Tap:
+    """A tap on the locked-down run, as its ``cli`` identity (reads, and netem/set queries)."""
+    return Tap(endpoint, prefix, credentials=str(tmp / "certs" / "cli.json"))
 
 
 
@@ -50,20 +58,21 @@ def cut_2_1(settings: dict) -> bool:
     return settings.get("links", {}).get("2:1", {}).get("drop") == 1.0
 
 
-def netem_cli(endpoint: str, prefix: str, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(fleet_argv("netem", "set", "--connect", endpoint, "--prefix", prefix, *args),
+def netem_cli(tmp, endpoint: str, prefix: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(fleet_argv("netem", "set", "--connect", endpoint, "--prefix", prefix,
+                                     "--credentials", str(tmp / "certs" / "cli.json"), *args),
                           capture_output=True, text=True, timeout=GUARD_S)
 
 
 def test_live_link_cut_stops_robot_1_translating_while_it_lasts(tmp_path) -> None:
-    prefix, ep = new_prefix("live"), f"tcp/127.0.0.1:{free_port()}"
+    prefix, ep = new_prefix("live"), f"tls/127.0.0.1:{free_port()}"
     # the paper's completeness contract: a robot missing a packet does not translate
     p = start_run(tmp_path, prefix, ep, "--realtime", "--tick-s", "0.1", "--link", "2:1=1.0", "--max-ticks", "900",
                   "--completeness", "strict")
-    tap = Tap(ep, prefix)
+    tap = cli_tap(tmp_path, ep, prefix)
     try:
         assert tap.wait_for(lambda t: t.last_tick() >= 5, GUARD_S), "the fleet did not start"
-        r = netem_cli(ep, prefix, "--link", "2:1", "--clear")  # the start cut is lifted live
+        r = netem_cli(tmp_path, ep, prefix, "--link", "2:1", "--clear")  # the start cut is lifted live
         assert r.returncode == 0 and "staged" in r.stdout, r.stderr
 
         def robot1_moved(t: Tap) -> bool:
@@ -79,7 +88,7 @@ def test_live_link_cut_stops_robot_1_translating_while_it_lasts(tmp_path) -> Non
         assert tap.wait_for(live_cut, GUARD_S)
         k_cut = live_cut(tap)[0]
         assert tap.wait_for(lambda t: t.last_tick() >= k_cut + 12, GUARD_S)
-        r = netem_cli(ep, prefix, "--link", "2:1", "--clear")
+        r = netem_cli(tmp_path, ep, prefix, "--link", "2:1", "--clear")
         assert r.returncode == 0, r.stderr
         rc, s, err = finish(p)
     finally:
@@ -108,9 +117,9 @@ def test_live_link_cut_stops_robot_1_translating_while_it_lasts(tmp_path) -> Non
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_interrupt_stops_every_process(sig: int, tmp_path) -> None:
-    prefix, ep = new_prefix("int"), f"tcp/127.0.0.1:{free_port()}"
+    prefix, ep = new_prefix("int"), f"tls/127.0.0.1:{free_port()}"
     p = start_run(tmp_path, prefix, ep, "--realtime", "--tick-s", "0.2", "--max-ticks", "900")
-    tap = Tap(ep, prefix)
+    tap = cli_tap(tmp_path, ep, prefix)
     try:
         assert tap.wait_for(lambda t: t.last_tick() >= 2, GUARD_S)
         kids = children_of(p.pid)
@@ -127,9 +136,9 @@ def test_interrupt_stops_every_process(sig: int, tmp_path) -> None:
 
 
 def test_sigkill_of_the_supervisor_takes_the_fleet_down(tmp_path) -> None:
-    prefix, ep = new_prefix("kill"), f"tcp/127.0.0.1:{free_port()}"
+    prefix, ep = new_prefix("kill"), f"tls/127.0.0.1:{free_port()}"
     p = start_run(tmp_path, prefix, ep, "--realtime", "--tick-s", "0.2", "--max-ticks", "900")
-    tap = Tap(ep, prefix)
+    tap = cli_tap(tmp_path, ep, prefix)
     try:
         assert tap.wait_for(lambda t: t.last_tick() >= 2, GUARD_S)
         kids = children_of(p.pid)
@@ -143,9 +152,9 @@ def test_sigkill_of_the_supervisor_takes_the_fleet_down(tmp_path) -> None:
 
 
 def test_a_crashed_robot_is_reported_by_name(tmp_path) -> None:
-    prefix, ep = new_prefix("crash"), f"tcp/127.0.0.1:{free_port()}"
+    prefix, ep = new_prefix("crash"), f"tls/127.0.0.1:{free_port()}"
     p = start_run(tmp_path, prefix, ep, "--realtime", "--tick-s", "0.2", "--max-ticks", "900")
-    tap = Tap(ep, prefix)
+    tap = cli_tap(tmp_path, ep, prefix)
     try:
         assert tap.wait_for(lambda t: t.last_tick() >= 2, GUARD_S)
         kids = children_of(p.pid)

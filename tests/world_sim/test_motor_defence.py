@@ -1,0 +1,226 @@
+"""The motor side defends itself: the world core refuses what a robot must not do, and halts and
+rejoins robots exactly as docs/semantics.md 3b says (node level, in memory, no processes).
+
+- a command only counts from the robot its key names; a command into an obstacle, off the map
+  or with an unknown input is refused: the robot stays, an ``Event`` and a counter say so;
+- a robot whose commands missed H consecutive ticks is listed halted in ``Tick(H)`` with
+  ``k_h = H``; a robot whose liveliness token is gone, in the tick after; from then on its
+  commands are ignored and the fleet's ticks no longer wait for it;
+- a rejoin request is granted once: ``Tick(k_r)`` names the robot rejoined in its cell, and its
+  commands are executed from ``k_r + 1`` on;
+- the relay core follows the world: it closes a tick without the packets of the robots the world
+  excused (``Missed``) or halted (``Tick.halted``).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from hypothesis import given, settings, strategies as st
+
+from fleet.wire import keys, protocol
+from netem.loss import LinkSpec, LossNetwork
+from netem.node import RelayNode, Source as RelaySource
+from robot_agent.abstraction import Input
+from robot_agent.packet import Packet, encode_packet
+from world_sim.node import Alive, Received, Shutdown, Source, Wake
+
+EDGE = '''name = "edge"
+grid = 0.2
+robot_radius = 0.0704
+position_error = 0.02
+map = """
+....
+....
+"""
+
+[[robots]]
+start_cell = [0, 0]
+target_cell = [3, 1]
+heading = 180
+
+[[robots]]
+start_cell = [3, 1]
+target_cell = [0, 0]
+heading = 0
+'''
+
+
+def cells(poses: protocol.Poses) -> dict[int, tuple[int, int]]:
+    return {row[0]: (row[4], row[5]) for row in poses.poses}
+
+
+def deliver(h, k: int, silent: tuple[int, ...] = (), why: str = "withheld"):
+    """Tick k's packets of every robot but ``silent`` (rows ``why`` for those), each to all."""
+    out = []
+    for i in h.sc.roster:
+        if i not in silent:
+            out += h.send_packet(h.packet(i, k, cell=h.node.states[i][0]))
+    rows = [(i, j, 0 if i in silent else 1, why if i in silent else "", 0)
+            for i in h.sc.roster for j in h.sc.roster if i != j]
+    return out + h.delivery(k, rows)
+
+
+def test_a_command_on_another_robots_key_is_refused_and_counted(world_node) -> None:
+    h = world_node("paper-n3")
+    h.go_live()
+    forged = protocol.encode(protocol.Command(0, 2, int(Input.FWD)))
+    assert h.send(Received(Source.COMMAND, forged, "robot/1/cmd")) == []
+    assert h.send(Received(Source.COMMAND, forged, "")) == []
+    h.send(Received(Source.COMMAND, protocol.encode(protocol.Command(0, 9, 1)), "robot/9/cmd"))
+    assert 2 not in h.node.cmds.get(0, {}) and h.node.refusals.counts == {"wrong robot": 2,
+                                                                         "unknown robot": 1}
+    out = h.decide(0)  # every robot's own command: stay
+    assert cells(h.of(protocol.Poses, out)[0]) == {i: s[0] for i, s in h.start.items()}
+    h.send(Shutdown())
+    assert h.node.summary["refused"] == {"unknown robot": 1, "wrong robot": 2}
+
+
+def test_a_command_into_an_obstacle_is_refused_and_the_robot_stays(world_node) -> None:
+    h = world_node("paper-n3")
+    h.go_live()
+    assert not h.sc.grid.is_free((9, 2))  # behind robot 1, which faces west from (8, 2)
+    out = h.decide(0, {1: Input.BACK})
+    [event] = h.of(protocol.Event, out)
+    assert (event.kind, event.robots, event.cells) == ("command refused: into an obstacle", (1,),
+                                                       ((8, 2), (9, 2)))
+    assert cells(h.of(protocol.Poses, out)[0])[1] == (8, 2)
+    assert h.node.result.violations == [] and h.node.refusals.counts == {"into an obstacle": 1}
+
+
+def test_a_command_off_the_map_or_with_an_unknown_input_is_refused(world_node, tmp_path: Path) -> None:
+    path = tmp_path / "edge.toml"
+    path.write_text(EDGE)
+    h = world_node(str(path))
+    h.go_live()
+    out = h.decide(0, {1: Input.FWD, 2: 99})  # robot 1 faces west from (0, 0); 99 is no input
+    assert sorted(e.kind for e in h.of(protocol.Event, out)) == ["command refused: off the map",
+                                                                  "command refused: unknown input"]
+    assert cells(h.of(protocol.Poses, out)[0]) == {1: (0, 0), 2: (3, 1)}
+    assert h.node.states[2] == h.start[2]  # not even a rotation came of it
+    assert h.node.refusals.counts == {"off the map": 1, "unknown input": 1}
+
+
+def test_h_missed_commands_halt_the_robot_at_tick_h(world_node) -> None:
+    """A frozen robot 2: each tick goes on at the command deadline without it; the relay is told
+    (``Missed``); after H = 3 misses ``Tick(3)`` lists it halted since 3, and later ticks no longer
+    wait for it; its commands are ignored from then on."""
+    h = world_node("paper-n3", command_timeout=1.0, halt_after=3, stall_timeout=60.0)
+    h.go_live()
+    for k in range(3):
+        assert h.decide(k, robots=(1, 3)) == []  # waits for robot 2 until the deadline
+        assert h.node.next_deadline() == h.node.t_tick + 1.0
+        out = h.send(Wake(), at=h.node.t_tick + 1.0)
+        assert [(m.tick, m.robots) for m in h.of(protocol.Missed, out)] == [(k, (2,))]
+        [tick] = h.of(protocol.Tick, deliver(h, k, silent=(2,)))
+        assert tick.tick == k + 1
+        assert tick.halted == ((() if k < 2 else ((2, 3),)))
+    assert h.node.halts == [(2, 3, "3 commands missed in a row")]
+    out = h.decide(3, {2: Input.FWD}, {2: (1, 7)}, robots=(2,))  # a command of the halted robot
+    assert out == []
+    out = h.decide(3, robots=(1, 3))  # executed at once: nobody waits for robot 2 any more
+    assert cells(h.of(protocol.Poses, out)[0])[2] == (1, 6) and h.of(protocol.Missed, out) == []
+    assert h.node.refusals.counts == {"halted robot": 1}
+    [tick] = h.of(protocol.Tick, deliver(h, 3, silent=(2,), why="halted"))
+    assert tick.halted == ((2, 3),) and h.node.summary is None
+
+
+def test_a_lost_liveliness_token_halts_the_robot_in_the_next_tick(world_node) -> None:
+    h = world_node("paper-n3")
+    h.go_live()
+    assert h.decide(0, robots=(1, 3)) == []
+    out = h.send(Alive("robot-2", False), at=1.0)  # lock-step no longer waits for it
+    assert [(m.tick, m.robots) for m in h.of(protocol.Missed, out)] == [(0, (2,))]
+    assert h.of(protocol.Poses, out)[0].tick == 1
+    [tick] = h.of(protocol.Tick, deliver(h, 0, silent=(2,)))
+    assert (tick.tick, tick.halted) == (1, ((2, 1),))
+    assert h.node.halts == [(2, 1, "liveliness token gone")]
+    h.send(Wake(), at=1.0 + 4 * h.node.clock.comeback_s)  # a robot's loss never aborts the run
+    assert h.node.summary is None
+
+
+def test_a_robot_gone_after_its_command_is_excused_while_the_delivery_is_awaited(world_node) -> None:
+    h = world_node("paper-n3")
+    h.go_live()
+    h.decide(0)  # all three commanded: executed; now waiting for Delivery(0)
+    out = h.send(Alive("robot-3", False))
+    assert [(m.tick, m.robots) for m in h.of(protocol.Missed, out)] == [(0, (3,))]
+
+
+def test_a_rejoin_is_named_in_the_tick_and_commands_run_from_the_next_one(world_node) -> None:
+    h = world_node("paper-n3")
+    h.go_live()
+    h.decide(0, robots=(1, 3))
+    h.send(Alive("robot-2", False))
+    deliver(h, 0, silent=(2,))
+    h.send(Alive("robot-2", True))  # a new process: its token alone does not rejoin it
+    h.decide(1, robots=(1, 3))
+    h.msg("REJOIN", protocol.Rejoin(2, 7), 2)
+    h.msg("REJOIN", protocol.Rejoin(3, 8), 2)  # on robot 2's key: refused
+    [tick] = h.of(protocol.Tick, deliver(h, 1, silent=(2,), why="halted"))
+    assert (tick.tick, tick.halted, tick.rejoined) == (2, (), ((2, 2, 1, 6),))
+    assert h.node.rejoins == [(2, 2)] and h.node.refusals.counts == {"wrong robot": 1}
+    assert h.decide(2, robots=(1, 3)) == []  # tick k_r waits for the rejoined robot's step
+    out = h.decide(2, {2: Input.FWD}, {2: (1, 7)}, robots=(2,))
+    assert cells(h.of(protocol.Poses, out)[0])[2] == (1, 6)  # k_r: not executed
+    h.msg("REJOIN", protocol.Rejoin(2, 7), 2)  # the same request again: granted once only
+    [tick] = h.of(protocol.Tick, deliver(h, 2))
+    assert (tick.tick, tick.halted, tick.rejoined) == (3, (), ())
+    out = h.decide(3, {2: Input.FWD})
+    assert cells(h.of(protocol.Poses, out)[0])[2] == (1, 7)  # k_r + 1: executed
+    assert h.node.result.violations == []
+
+
+def test_the_run_ends_when_only_halted_robots_are_not_home(world_node) -> None:
+    """Without a wait for rejoins the run ends as soon as every other robot arrived (the halted
+    one is reported); with one, the next tick is held until a rejoin or the wait is over."""
+    for wait in (0.0, 5.0):
+        h = world_node("paper-n3", max_ticks=50, rejoin_wait=wait)
+        h.go_live()
+        h.decide(0, robots=(1, 3))
+        h.send(Alive("robot-2", False), at=0.0)
+        h.node.result.arrived = [True, False, True]  # robots 1 and 3 home (a shortcut)
+        h.node.result.arrival_tick.update({1: 1, 3: 1})
+        h.node._park(0.0)
+        deliver(h, 0, silent=(2,))
+        if wait:
+            assert h.node.summary is None and h.node.next_deadline() <= wait
+            h.send(Wake(), at=wait)
+        assert h.node.summary is not None, wait
+
+
+@settings(max_examples=25, deadline=None)
+@given(halted=st.sets(st.sampled_from((1, 2, 3))), excused=st.sets(st.sampled_from((1, 2, 3))),
+       withheld=st.sets(st.sampled_from((1, 2, 3))))
+def test_the_relay_closes_a_tick_without_halted_and_excused_robots(halted, excused, withheld) -> None:
+    """Every robot's row is decided once it reported, is excused by ``Missed`` or halted by the
+    Tick: ``halted`` rows for halted robots (even if they sent), the Missed reason for excused
+    ones that sent nothing, ``withheld`` for a withheld notice; never a delivery before that."""
+    roster = (1, 2, 3)
+    node = RelayNode(roster, LossNetwork(0, LinkSpec()), False)
+
+    def feed(source, payload: bytes, key: str = "") -> list:
+        return [(k, m) for k, m in node.handle(Received(source, payload, key), 0.0)]
+
+    out = feed(RelaySource.TICK, protocol.encode(protocol.Tick(0, 0.0, tuple((i, 0) for i in sorted(halted)))))
+    reporters = [i for i in roster if i not in excused or i in withheld]
+    for i in reporters:
+        if i in withheld:
+            msg = protocol.encode(protocol.Withheld(0, i))
+            out += feed(RelaySource.WITHHELD, msg, f"robot/{i}/withheld")
+        else:
+            p = Packet(i, 0, 1, (i, i), 0, (i, i))
+            out += feed(RelaySource.PACKET, encode_packet(p), f"robot/{i}/packet")
+    if excused - withheld - halted:  # silent robots nobody excused yet: the tick waits for them
+        assert not [k for k, _ in out if k == keys.DELIVERY]
+    if excused:
+        out += feed(RelaySource.MISSED, protocol.encode(protocol.Missed(0, tuple(sorted(excused)), "lost")))
+    [delivery] = [protocol.decode(m) for k, m in out if k == keys.DELIVERY]
+    for i, j, copies, reason, _ in delivery.links:
+        if i in halted:
+            assert (copies, reason) == (0, "halted")
+        elif i in withheld:
+            assert (copies, reason) == (0, "withheld")
+        elif i in excused:
+            assert (copies, reason) == (0, "lost")
+        else:
+            assert (copies, reason) == (1, "")
