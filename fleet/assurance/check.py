@@ -133,6 +133,12 @@ class CheckOptions:
     liveness: bool = True
     stop_at_violation: bool = True
     reduce: bool = True           # reach: the union age cap and dead packet fields (docs/assurance.md)
+    lookahead: bool = True        # search the one-tick lookahead classes (quotient.py; not with halts)
+
+    @property
+    def quotient(self) -> bool:
+        """Whether the search runs on lookahead classes (exact; not defined with halts)."""
+        return self.lookahead and not self.halts
 
     def validate(self) -> None:
         if self.shield not in (ALPHA, BETA):
@@ -421,13 +427,14 @@ class Model:
         rows = []
         for i in self.roster:
             m = lm.get(i)
-            if m is None:
-                rows.append(None)
-                continue
-            rows.append(tuple((s, (self._age(kn.tick, k, halted.get(s), kn.cell, kn.next_cell), kn.cell,
-                                   kn.next_cell, tuple(sorted(kn.blocked)), kn.real))
-                              for s, kn in sorted(m.items())))
+            rows.append(None if m is None else self._clrow(m, k, halted))
         return self._lm.add(tuple(rows))
+
+    def _clrow(self, m: dict[int, Known], k: int, halted: dict[int, int]) -> tuple:
+        """One robot's rebuilt memory, canonical at tick ``k`` (ages, capped)."""
+        return tuple((s, (self._age(kn.tick, k, halted.get(s), kn.cell, kn.next_cell), kn.cell,
+                          kn.next_cell, tuple(sorted(kn.blocked)), kn.real))
+                     for s, kn in sorted(m.items()))
 
     def _misc_id(self, lm_id: int, hcap: dict[int, int], halted, used: dict[int, int], kc: int) -> int:
         halted_c = tuple(sorted((i, min(hcap.get(i, 0), self.kcap)) for i in halted))
@@ -717,23 +724,37 @@ class Model:
         out = self._omemo[mk] = [tuple(g) for g in groups.values()]
         return out
 
-    def _fates(self, rest: tuple[int, ...], sent: tuple[tuple[int, int], ...]) -> tuple[list[int], list[tuple]]:
-        """Every fate of every link of the sent packets: (multiset ids, fates) in product order."""
+    def _fates(self, rest: tuple[int, ...], sent: tuple[tuple[int, int], ...]) -> tuple[tuple[int, ...], tuple]:
+        """Every fate of every link of the sent packets: (multiset ids in product order, the links
+        ``(sender, receiver)``); :func:`fate_tuple` names the fates of one combination."""
         fk = (rest, sent)
         hit = self._fmemo.get(fk)
         if hit is not None:
             return hit
         links = [(s, pid, r) for s, pid in sent for r in self.roster if r != s]
-        plist, flist = [], []
-        for fs in product([DROP] + list(range(self.opts.max_late + 1)), repeat=len(links)):
+        plist = []
+        for fs in product(self.fate_values, repeat=len(links)):
             entries = list(rest)
             for (s, pid, r), f in zip(links, fs):
                 if f != DROP:
                     entries.append(self._entry(f, r, pid))
             plist.append(self._multiset(entries))
-            flist.append(tuple((s, r, f) for (s, _p, r), f in zip(links, fs)))
-        hit = self._fmemo[fk] = (plist, flist)
+        hit = self._fmemo[fk] = (tuple(plist), tuple((s, r) for s, _p, r in links))
         return hit
+
+    @property
+    def fate_values(self) -> list[int]:
+        return [DROP] + list(range(self.opts.max_late + 1))
+
+    def fate_tuple(self, links: tuple, index: int) -> tuple[tuple[int, int, int], ...]:
+        """The fates ``(sender, receiver, fate)`` of combination ``index`` of :meth:`_fates`
+        (``itertools.product`` order: the last link varies fastest)."""
+        vals = self.fate_values
+        out = []
+        for s, r in reversed(links):
+            index, f = divmod(index, len(vals))
+            out.append((s, r, vals[f]))
+        return tuple(reversed(out))
 
     def groups(self, key: int):
         """The resolutions of the tick from canonical state ``key``, grouped: one group per
@@ -826,15 +847,14 @@ class Model:
                             why[i] = why_tab[wix[(i, c)]]
                     viols = vmemo[cells] = check_tick(k, before, dict(zip(roster, cells)), announced, {}, {}, why)
                 at_goal = not any_halted and all(goal[i](after[i]) for i in roster)
-                plist, flist = self._fates(rest_e, tuple(sent))
-                yield b, plist, mult, viols, at_goal, (halt, rejoin, live, picks, movers, stayed, flist)
+                plist, links = self._fates(rest_e, tuple(sent))
+                yield b, plist, mult, viols, at_goal, (halt, rejoin, live, picks, movers, stayed, links)
 
-    @staticmethod
-    def choice_of(meta, index: int) -> Choice:
+    def choice_of(self, meta, index: int) -> Choice:
         """The adversary's choice of fate combination ``index`` of a group."""
-        halt, rejoin, live, picks, movers, stayed, flist = meta
+        halt, rejoin, live, picks, movers, stayed, links = meta
         return Choice(halt, rejoin, tuple((i, o[1]) for i, o in zip(live, picks)),
-                      tuple(live[n] for n in movers if n in stayed), flist[index])
+                      tuple(live[n] for n in movers if n in stayed), self.fate_tuple(links, index))
 
     def successor_keys(self, j: Joint):
         """``(choice, successor key, violations, at goal, mult)`` per distinct resolution of the
@@ -890,6 +910,8 @@ class CheckResult:
     stuck_states: int = 0            # states from which no resolution reaches every goal
     stuck_trace: list[Choice] = field(default_factory=list)
     model: Model | None = None
+    lookahead: bool = False          # the states counted are lookahead classes (quotient.py)
+    tables: dict[str, int] = field(default_factory=dict)
 
     @property
     def states_per_s(self) -> float:
@@ -902,7 +924,7 @@ class CheckResult:
     def summary(self) -> dict:
         return {"instance": self.name, "robots": self.robots, "shield": self.shield,
                 "completeness": self.completeness, "max_late": self.max_late, "halts": self.halts,
-                "mutant": self.mutant, "states": self.states, "transitions": self.transitions,
+                "mutant": self.mutant, "lookahead": self.lookahead, "states": self.states, "transitions": self.transitions,
                 "edges": self.edges, "depth": self.depth, "seconds": round(self.seconds, 3),
                 "peak_mib": round(self.peak_mib, 1),
                 "states_per_s": round(self.states_per_s, 1) if self.seconds else None,
@@ -919,14 +941,28 @@ def peak_rss_mib() -> float:
     return rss / (2 ** 20 if sys.platform == "darwin" else 2 ** 10)
 
 
-def _trace(model: Model, keys_: list[int], parent, sid: int) -> list[Choice]:
-    """The choices along the BFS tree from the initial state to ``sid`` (re-derived by expanding
-    each parent again, so the search stores no choice per state)."""
-    path = []
+def _path(parent, sid: int) -> list[int]:
+    """The state ids on the BFS tree from the initial state to ``sid``."""
+    path = [sid]
     while parent[sid] >= 0:
-        path.append(sid)
         sid = parent[sid]
-    return [model.choice_to(keys_[parent[c]], keys_[c]) for c in reversed(path)]
+        path.append(sid)
+    return path[::-1]
+
+
+def _trace(model: Model, keys_: list[int], parent, sid: int, quotient=None, violation: bool = False
+           ) -> list[Choice]:
+    """The choices along the BFS tree from the initial state to ``sid`` (re-derived by expanding
+    each parent again, so the search stores no choice per state); with ``violation`` one more
+    tick, the first violating resolution from ``sid``."""
+    path = _path(parent, sid)
+    if quotient is not None:
+        return quotient.trace([keys_[c] for c in path], violation)
+    out = [model.choice_to(keys_[a], keys_[b]) for a, b in zip(path, path[1:])]
+    if violation:
+        out.append(next(model.choice_of(meta, 0) for _b, _p, _m, viols, _g, meta in model.groups(keys_[sid])
+                        if viols))
+    return out
 
 
 def check(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None
@@ -939,14 +975,20 @@ def check(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], 
     """
     model = Model(sc, opts)
     res = CheckResult(sc.name, len(sc.robots), opts.shield, opts.completeness, opts.max_late, opts.halts,
-                      opts.mutant, model=model)
+                      opts.mutant, model=model, lookahead=opts.quotient)
     t0 = time.perf_counter()
     max_states, max_depth = opts.max_states, opts.max_depth
+    quot = None
     with ExitStack() as stack:
         for p in mutant_patches(opts.mutant):
             stack.enter_context(p)
         init = model.initial()
         key0 = model.canon(init)
+        space = model
+        if opts.quotient:
+            from fleet.assurance.quotient import Quotient
+            quot = space = Quotient(model)
+            key0 = quot.class_of(key0)
         ids: dict[int, int] = {key0: 0}
         keys_: list[int] = [key0]
         parent, depth = array("i", [-1]), array("i", [0])
@@ -963,11 +1005,11 @@ def check(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], 
                 continue
             out = set()
             stop = False
-            for base, plist, mult, viols, at_goal, meta in model.groups(keys_[sid]):
+            for base, plist, mult, viols, at_goal, meta in space.groups(keys_[sid]):
                 transitions += mult * len(plist)
                 if viols and res.violation is None:
                     res.violation = viols[0]
-                    res.violation_trace = _trace(model, keys_, parent, sid) + [model.choice_of(meta, 0)]
+                    res.violation_trace = _trace(model, keys_, parent, sid, quot, violation=True)
                     if opts.stop_at_violation:
                         stop = True
                         break
@@ -1003,12 +1045,16 @@ def check(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], 
         last_o = replay_trace(sc, opts, res.violation_trace)[-1]
         res.violation = last_o.violations[0] if last_o.violations else res.violation
     if opts.liveness and res.violation is None and res.complete:
-        _liveness(res, model, keys_, succ_off, succ, goal, parent)
+        with ExitStack() as stack:  # the stuck trace is re-derived with the same step()
+            for p in mutant_patches(opts.mutant):
+                stack.enter_context(p)
+            _liveness(res, model, keys_, succ_off, succ, goal, parent, quot)
+    res.tables = {**model.table_sizes(), **(quot.table_sizes() if quot is not None else {})}
     res.peak_mib = peak_rss_mib()  # after the liveness pass, which briefly holds the edge arrays
     return res
 
 
-def _liveness(res: CheckResult, model: Model, keys_, succ_off, succ, goal, parent) -> None:
+def _liveness(res: CheckResult, model: Model, keys_, succ_off, succ, goal, parent, quot=None) -> None:
     """States that cannot reach 'every robot at its goal' under any resolution (backward BFS on
     the successor arrays, vectorised)."""
     import numpy as np
@@ -1037,7 +1083,7 @@ def _liveness(res: CheckResult, model: Model, keys_, succ_off, succ, goal, paren
     stuck = np.flatnonzero(~can)
     res.stuck_states = int(stuck.size)
     if stuck.size:  # ids are in BFS order: the first stuck id is a shallowest one
-        res.stuck_trace = _trace(model, keys_, parent, int(stuck[0]))
+        res.stuck_trace = _trace(model, keys_, parent, int(stuck[0]), quot)
 
 
 # ---------------------------------------------------------------------------------------------

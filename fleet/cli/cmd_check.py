@@ -51,6 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mutant", choices=MUTANTS, help="weaken the shield to show the check has teeth")
     p.add_argument("--no-reduce", action="store_true",
                    help="reach: keep the coarser age cap and every packet field (no sound reduction)")
+    p.add_argument("--no-lookahead", action="store_true",
+                   help="search canonical states, not their one-tick lookahead classes (same verdict)")
     p.add_argument("--max-states", type=int, default=2_000_000, metavar="N",
                    help="state bound per instance; exceeding it ends the search with status 1")
     p.add_argument("--max-depth", type=int, default=None, metavar="D", help="tick bound (status 1 if hit)")
@@ -108,7 +110,7 @@ def _options(args: argparse.Namespace) -> CheckOptions:
     opts = CheckOptions(shield=args.shield, completeness=args.completeness, max_late=args.max_late,
                         halts=args.halts, max_halts=args.max_halts, rejoin=not args.no_rejoin,
                         mutant=args.mutant, max_states=args.max_states, max_depth=args.max_depth,
-                        reduce=not args.no_reduce)
+                        reduce=not args.no_reduce, lookahead=not args.no_lookahead)
     opts.validate()
     if args.max_depth is not None and args.max_depth < 1:
         raise UserError("--max-depth", "must be at least 1")
@@ -136,7 +138,8 @@ class _Progress:
 def _line(r: CheckResult) -> str:
     verdict = ("VIOLATION" if r.violation else "safe" if r.complete else "INCOMPLETE (bound hit)")
     live = (f"  cannot-reach-goal states {r.stuck_states}" if r.complete and not r.violation else "")
-    return (f"{r.name}: {verdict}  states {r.states}  transitions {r.transitions}  edges {r.edges}  depth {r.depth}  "
+    kind = " (lookahead classes)" if r.lookahead else ""
+    return (f"{r.name}: {verdict}  states {r.states}{kind}  transitions {r.transitions}  edges {r.edges}  depth {r.depth}  "
             f"{r.seconds:.2f} s  {r.states_per_s:.0f} states/s  peak {r.peak_mib:.0f} MiB{live}")
 
 

@@ -88,20 +88,20 @@ def test_alpha_deadlocks_are_counted_with_a_trace():
 # ---------------------------------------------------------------------------------------------
 
 def test_exact_count_2x2_alpha_strict():
-    r = check(suite_scenario("2x2", 2), CheckOptions(shield="alpha", completeness="strict"))
+    r = check(suite_scenario("2x2", 2), CheckOptions(shield="alpha", completeness="strict", lookahead=False))
     assert (r.states, r.transitions, r.depth) == (528, 2517, 8)
 
 
 def test_exact_count_2x2_beta_strict():
     """Beta's random branches with equal results are expanded once, but each is still counted."""
-    r = check(suite_scenario("2x2", 2), CheckOptions(shield="beta", completeness="strict"))
+    r = check(suite_scenario("2x2", 2), CheckOptions(shield="beta", completeness="strict", lookahead=False))
     assert (r.states, r.transitions, r.depth) == (4158, 28480, 11)
     assert r.edges == 21856 < r.transitions  # distinct (state, successor) pairs
 
 
 def test_beta_liveness_counts_on_pocket():
     """The vectorised backward search agrees with the earlier per-state one (same counts)."""
-    r = check(suite_scenario("pocket", 2), CheckOptions(shield="beta", completeness="strict"))
+    r = check(suite_scenario("pocket", 2), CheckOptions(shield="beta", completeness="strict", lookahead=False))
     assert r.complete and r.violation is None
     assert (r.states, r.transitions, r.goal_states, r.stuck_states) == (6616, 44240, 128, 492)
     outs = replay_trace(r.model.sc, r.model.opts, r.stuck_trace)
@@ -150,7 +150,8 @@ def test_brute_force_agrees_with_the_search():
     concrete = _brute_force(sc, depth)
     model = Model(sc, CheckOptions(shield="alpha", completeness="strict"))
     brute = {model.canon(j) for j in concrete}
-    r = check(sc, CheckOptions(shield="alpha", completeness="strict", max_depth=depth, liveness=False))
+    r = check(sc, CheckOptions(shield="alpha", completeness="strict", max_depth=depth, liveness=False,
+                               lookahead=False))
     assert not r.complete  # the depth bound cut the search
     assert r.states == len(brute)
     assert len(concrete) > len(brute)  # the canonical forms do merge states
@@ -276,13 +277,15 @@ def test_mutant_patches_are_undone():
 # ---------------------------------------------------------------------------------------------
 
 def test_cli_safe_exit_0(capsys):
-    assert cli.main(["check", "--scenario", "2x2", "--shield", "alpha", "--completeness", "strict"]) == 0
+    assert cli.main(["check", "--scenario", "2x2", "--shield", "alpha", "--completeness", "strict",
+                     "--no-lookahead"]) == 0
     out = capsys.readouterr().out
     assert "2x2-n2: safe  states 528  transitions 2517" in out
 
 
 def test_cli_json(capsys):
-    assert cli.main(["check", "--scenario", "2x2", "--shield", "alpha", "--completeness", "strict", "--json"]) == 0
+    assert cli.main(["check", "--scenario", "2x2", "--shield", "alpha", "--completeness", "strict", "--json",
+                     "--no-lookahead"]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
     assert lines[0]["states"] == 528 and lines[-1]["total"]["exit"] == 0
     for key in ("transitions", "depth", "seconds", "peak_mib", "states_per_s"):
@@ -433,8 +436,8 @@ def test_reach_counts_with_and_without_the_reductions():
     """2x2 alpha reach: the unreduced search explores the graph measured before the reductions
     (2226 states, 11603 transitions, depth 8); the reductions merge it to 951 states."""
     sc = suite_scenario("2x2", 2)
-    full = check(sc, CheckOptions(shield="alpha", completeness="reach", reduce=False))
-    red = check(sc, CheckOptions(shield="alpha", completeness="reach"))
+    full = check(sc, CheckOptions(shield="alpha", completeness="reach", reduce=False, lookahead=False))
+    red = check(sc, CheckOptions(shield="alpha", completeness="reach", lookahead=False))
     assert (full.states, full.transitions, full.depth) == (2226, 11603, 8)
     assert (red.states, red.transitions, red.depth) == (951, 4832, 8)
     assert full.violation is None and red.violation is None and full.complete and red.complete
@@ -443,6 +446,6 @@ def test_reach_counts_with_and_without_the_reductions():
 
 def test_cli_no_reduce(capsys):
     assert cli.main(["check", "--scenario", "2x3", "--shield", "alpha", "--completeness", "reach",
-                     "--no-reduce", "--json"]) == 0
+                     "--no-reduce", "--no-lookahead", "--json"]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.splitlines() if x.startswith("{")]
     assert lines[0]["states"] == 213
