@@ -6,7 +6,8 @@ receiver, ``Delivery``, ``NetemState``): ``handle(event, now) -> list[Out]``.  L
 is delivered when every robot's packet of it is in, late copies (``reach``) queued for the inbox
 of their arrival tick; realtime, each surviving copy is due ``delay_s`` after ``now``, and the
 driver wakes the node at :meth:`RelayNode.next_deadline`.  Loss settings staged by a change are
-installed at the next tick boundary, where ``NetemState`` is published.  The queryables' answers
+installed at the next tick boundary, where ``NetemState`` is published; so is the world's
+``TickPeriod`` (realtime ``run/tick_s``): from its tick on it is the late-packet deadline.  The queryables' answers
 are the pure :func:`set_reply` and :func:`state_reply`.  Log lines are data
 (:meth:`RelayNode.take_log`).
 
@@ -26,8 +27,10 @@ from fleet.wire.auth import NO_AUTH, Guard, Keyring, owners, robot_name
 from fleet.wire.sansio import INFO, WARNING, LogLine, Out, Received, Rejections, Shutdown, Wake
 from netem.loss import LossNetwork, Row, fan_out, merge_arrivals
 from netem.settings import NetemSettings, SettingsError
-from robot_agent.packet import PacketError, decode_packet
+from robot_agent.packet import PacketError
 
+
+TICK_SLACK = 8  # how far ahead of the relay's tick a robot's packet may be
 
 class Source(enum.Enum):
     """Which subscription a received message came from."""
@@ -86,12 +89,15 @@ class RelayNode:
     """The relay's decisions: each packet's fate per directed link, and when to deliver it."""
 
     def __init__(self, roster: Iterable[int], net: LossNetwork, realtime: bool,
-                 keyring: Keyring = NO_AUTH, seq0: int = 0) -> None:
+                 keyring: Keyring = NO_AUTH, seq0: int = 0,
+                 decoding: protocol.Decoding = protocol.PLAIN) -> None:
+        """``decoding``: how bytes become messages (the in-memory fleet shares one memo)."""
         self.net, self.realtime = net, realtime
+        self._decode, self._decode_packet = decoding
         self.roster = tuple(roster)
         # sealed messages out, every message checked in (fleet.wire.auth); a robot's sealed packet
         # is forwarded as it came, so the robots check it end to end
-        self.guard = Guard(keyring, seq0, keys.RELAY_REJECTED)
+        self.guard = Guard(keyring, seq0, keys.RELAY_REJECTED, clocked=True)  # may restart mid-run
         self._sealed = b""  # the received message as it came (what a packet is forwarded as)
         self.settings = NetemSettings(net, self.roster)
         self.phase = RelayPhase.BEFORE_FIRST_TICK
@@ -180,7 +186,7 @@ class RelayNode:
             return None
         if ev.source is Source.PACKET:
             try:
-                named = decode_packet(payload).sender
+                named = self._decode_packet(payload).sender
             except PacketError:
                 named = None  # authentic but malformed: handled as before
             if named is not None and robot_name(named) not in owners(key):
@@ -220,6 +226,10 @@ class RelayNode:
         if sender is None:
             return []
         tick = self._tick_of(ev, sender, now)
+        if tick > self.tick + TICK_SLACK:  # a robot sends for the tick it acts in: a packet far
+            self.bad.reject("tick out of window",  # ahead is forged, and kept it grows memory
+                            f"robot {sender}: tick {tick} far ahead of {self.tick}", now)
+            return []
         payload = self._sealed if ev.source is Source.PACKET else None  # forwarded as it came
         if self.realtime:
             self._realtime_packet(sender, tick, payload, now)
@@ -229,7 +239,7 @@ class RelayNode:
     def _on_clock(self, ev: Received, now: float) -> list[Out]:
         """A stop message, or (realtime) the world's next tick."""
         try:
-            msg = protocol.decode(ev.payload)
+            msg = self._decode(ev.payload)
         except protocol.MessageError as exc:
             self.bad.reject(f"undecodable {ev.source.value}", f"undecodable {ev.source.value}: {exc}", now)
             return []
@@ -271,9 +281,9 @@ class RelayNode:
         """The tick a packet/withheld notice belongs to (a malformed packet: its sender's next)."""
         try:
             if ev.source is Source.PACKET:
-                tick = decode_packet(ev.payload).tick
+                tick = self._decode_packet(ev.payload).tick
             else:
-                msg = protocol.decode(ev.payload)
+                msg = self._decode(ev.payload)
                 if not isinstance(msg, protocol.Withheld):
                     raise protocol.MessageError(type(msg).__name__)
                 tick = msg.tick
@@ -281,7 +291,8 @@ class RelayNode:
             tick = self.expect[sender]
             self.bad.reject(f"malformed {ev.source.value}", f"malformed {ev.source.value} from robot "
                                                             f"{sender} (forwarded as tick {tick}): {exc}", now)
-        self.expect[sender] = max(self.expect[sender], tick + 1)
+        if tick <= self.tick + TICK_SLACK:  # a far tick is refused by the caller: it moves nothing
+            self.expect[sender] = max(self.expect[sender], tick + 1)
         return tick
 
     def _boundary(self, tick: int) -> list[Out]:

@@ -9,11 +9,14 @@ SIGTERM/SIGINT, ``Wake`` when no sample came within the driver's wait and ``Shut
 driver has unsubscribed and handed over every straggler.  ``now`` is the driver's monotonic clock
 (seconds); it only times the idle flush and the stop grace, never a log time.  The effects are
 plain data: ``Write(topic, log_time_ns, publish_time_ns, payload)``, ``FlushTick(tick)`` (close
-tick ``tick``'s chunk and hand it to the OS) and ``Close()`` (write the summary and indexes).
+tick ``tick``'s chunk and hand it to the OS), ``Close()`` (write the summary and indexes) and,
+with ``acknowledge``, an ``Out`` to put on the bus: ``Flushed(t)`` on ``recorder/flushed`` right
+after the ``FlushTick`` that put tick t on disk, so the world can hold the fleet until the
+recording keeps up (``fleet run --record-lag``).
 
-The rules: liveliness samples and ``foxglove/*`` (derived by the writer itself) are dropped,
-everything else is written as received; every ``world/tick`` first flushes the tick before it,
-and so does a quiet spell of ``IDLE_FLUSH_S``, so a SIGKILL loses at most the tick in progress.
+The rules: liveliness samples, the recorders' own ``recorder/flushed`` and ``foxglove/*``
+(derived by the writer itself) are dropped, everything else is written as received; every
+``world/tick`` first flushes the tick before it, and so does a quiet spell of ``IDLE_FLUSH_S``, so a SIGKILL loses at most the tick in progress.
 A signal stops at the first quiet moment (at most ``STOP_GRACE_S`` after it while samples keep
 coming); a ``fleet/control`` stop message after ``STOP_GRACE_S`` without samples, so late ones
 such as the summary are kept.  Samples handed over after the stop are still written: nothing
@@ -30,11 +33,12 @@ from dataclasses import dataclass
 from fleet.wire import keys, protocol
 from fleet.wire.auth import NO_AUTH, Guard, Keyring
 from fleet.wire.errors import UserError
-from fleet.wire.sansio import LogLine, Rejections, Shutdown, Wake
+from fleet.wire.sansio import LogLine, Out, Rejections, Shutdown, Wake
 
 IDLE_FLUSH_S = 0.25   # flush a partial tick after this long without samples (realtime runs)
 STOP_GRACE_S = 0.5    # after a stop message, keep writing until the fleet has been quiet this long
 CONTROL_STOP = "fleet/control stop"
+UNRECORDED = (keys.ALIVE, keys.RECORDER_FLUSHED)  # tokens, and the recorders' own acknowledgements
 
 
 class RecorderPhase(enum.Enum):
@@ -95,7 +99,7 @@ class Close:
     """Write the summary and indexes: the file is complete."""
 
 
-Effect = Write | FlushTick | Close
+Effect = Write | FlushTick | Close | Out  # Out: a message to put on the bus (``Flushed``), after the flush
 
 
 def extra_metadata(items: list[str], prefix: str, command_line: str | None = None) -> dict[str, str]:
@@ -133,11 +137,15 @@ def tick_of(payload: bytes) -> int | None:
 class RecorderNode:
     """The recorder's decisions: what to write, when to flush a tick, when the recording ends."""
 
-    def __init__(self, prefix: str, keyring: Keyring = NO_AUTH) -> None:
+    def __init__(self, prefix: str, keyring: Keyring = NO_AUTH, acknowledge: bool = False, seq0: int = 0) -> None:
         # every sample checked (fleet.wire.auth): an authentic one is written opened (its payload,
         # as without authentication, so every tool reads it); a dropped one is only counted, and
         # the tally is written at the end on ``recorder/rejected``
-        self.guard = Guard(keyring)
+        self.guard = Guard(keyring, seq0, clocked=True)  # seq0: a restarted recorder never reuses a seal's seq
+        # ``acknowledge``: put ``Flushed(t)`` on ``recorder/flushed`` once tick t is on disk (the
+        # back-pressure of ``fleet run --record``: docs/recording.md)
+        self.acknowledge = acknowledge
+        self.acked: int | None = None   # the newest tick acknowledged
         self.last_ns = 0                 # the newest receive time (the tally's log time)
         self.prefix = prefix.strip("/")  # to make topics relative
         self.key_prefix = prefix          # to make key expressions, as given
@@ -215,7 +223,7 @@ class RecorderNode:
         self.last = now
         topic = keys.topic_of(self.prefix, ev.key)  # the subscription is <prefix>/**
         out: list[Effect] = []
-        if topic != keys.ALIVE and not topic.startswith("foxglove/"):  # foxglove/*: the writer derives it
+        if topic not in UNRECORDED and not topic.startswith("foxglove/"):  # foxglove/*: the writer derives it
             opened = self._open(ev)
             out = [] if opened is None else self._write(topic, opened, now)
         if (self.phase is RecorderPhase.DRAINING and self.stop_reason != CONTROL_STOP
@@ -235,10 +243,12 @@ class RecorderNode:
 
     def _write(self, topic: str, ev: Received, now: float) -> list[Effect]:
         out: list[Effect] = []
+        ack: list[Effect] = []
         if topic == keys.TICK:
             if self.unflushed:  # the previous tick is complete: its own chunk, on disk
                 out.append(FlushTick(self.tick))
                 self.unflushed = 0
+            ack = self._ack(self.tick, tick_of(ev.payload))
             self.tick = tick_of(ev.payload)
             if self.tick is None:
                 self.bad.reject("malformed tick", "a world/tick sample that is no Tick (written as is)", now)
@@ -251,7 +261,18 @@ class RecorderNode:
         if topic == keys.CONTROL and is_stop(ev.payload):
             self._request_stop(CONTROL_STOP, now)
         self.bad.flush(now)
-        return out
+        return out + ack
+
+    def _ack(self, done: int | None, new: int | None) -> list[Effect]:
+        """``Flushed(done)`` when ``Tick(new)`` closed tick ``done`` (this incarnation saw its
+        ``Tick``, and ``new`` is later: a re-sent ``Tick`` closes nothing), sealed for the world."""
+        if not self.acknowledge or done is None or new is None or new <= done:
+            return []
+        if self.acked is not None and done <= self.acked:
+            return []
+        self.acked = done
+        out = [Out(keys.RECORDER_FLUSHED, protocol.encode(protocol.Flushed(done)))]
+        return list(self.guard.seal(out, done))
 
     def _on_wake(self, now: float) -> list[Effect]:
         out: list[Effect] = []

@@ -10,8 +10,11 @@ run without the scenario file.
 Zenoh delivers samples on its own threads; they are queued and written by the main thread only.
 Every ``world/tick`` closes the previous tick's chunk and flushes it to the OS (``--fsync`` also to
 the disk), and so does a quiet spell of ``IDLE_FLUSH_S`` (``recordings.node``): a SIGKILL loses at
-most the tick in progress.  SIGTERM or SIGINT, or a ``fleet/control`` stop message (after a short grace for late
-samples such as the summary), end the recording cleanly: a complete, indexed file, then the Zenoh
+most the tick in progress.  After each tick's flush it puts ``Flushed(tick)`` on
+``recorder/flushed``: ``fleet run --record`` holds the fleet while the recorder lags by more than
+``--record-lag`` ticks, which bounds what a killed recorder loses (docs/reliability.md).
+SIGTERM or SIGINT, or a ``fleet/control`` stop message (after a short grace for late samples such
+as the summary), end the recording cleanly: a complete, indexed file, then the Zenoh
 session is closed.  The liveliness token ``<P>/alive/recorder`` tells the supervisor it is
 subscribed.
 
@@ -25,13 +28,15 @@ import queue
 import signal
 import sys
 import time
+from collections.abc import Callable
 from types import FrameType
 
+from fleet.wire import keys
 from fleet.wire.auth import NO_AUTH, Keyring
 from fleet.wire.errors import UserError
 from fleet.mission.options import add_scenario_args, network_from_args, scenario_from_args
-from recordings.node import (LISTENING, Close, Effect, Event, FlushTick, Received, RecorderNode, Shutdown, Signal,
-                             Wake, Write, extra_metadata)
+from recordings.node import (LISTENING, Close, Effect, Event, FlushTick, Out, Received, RecorderNode, Shutdown,
+                             Signal, Wake, Write, extra_metadata)
 from recordings.writer import COMPRESSIONS, McapRecorder, default_path, run_metadata
 
 DEFAULT_PREFIX = "fleet"
@@ -82,8 +87,13 @@ class Recorder:
     listening; :meth:`finish` hands it the samples that arrived meanwhile and closes the file.
     """
 
-    def __init__(self, writer: McapRecorder, prefix: str, keyring: Keyring = NO_AUTH) -> None:
-        self.writer, self.node = writer, RecorderNode(prefix, keyring)
+    def __init__(self, writer: McapRecorder, prefix: str, keyring: Keyring = NO_AUTH,
+                 put: Callable[[str, bytes], None] | None = None) -> None:
+        """``put(relative key, payload)``: the node's acknowledgements (``Flushed``) go out through
+        it, each after the flush it acknowledges; None: the node acknowledges nothing."""
+        self.put = put
+        self.writer = writer
+        self.node = RecorderNode(prefix, keyring, acknowledge=put is not None, seq0=time.time_ns())
         self.samples: queue.SimpleQueue[Received] = queue.SimpleQueue()
         self.signalled = ""  # set by the signal handler, handed to the node by the main loop
 
@@ -132,6 +142,8 @@ class Recorder:
                 self.writer.end_tick()
             elif isinstance(e, Close):
                 self.writer.close()
+            elif isinstance(e, Out) and self.put is not None:
+                self.put(e.key, e.payload)
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -149,7 +161,9 @@ def cmd_record(args: argparse.Namespace) -> int:
         # the node decides every tick's flush (FlushTick), so the writer does not flush by itself
         writer = McapRecorder(out, meta, sc.source, compression=args.compression,
                               foxglove_channels=not args.no_foxglove, flush_every_tick=False, fsync=args.fsync)
-        rec = Recorder(writer, args.prefix, getattr(args, "keyring", NO_AUTH))
+        from fleet.wire.zconfig import PUT_LOCKSTEP
+        pubs = {k: session.declare_publisher(keys.full(args.prefix, k), **PUT_LOCKSTEP) for k in (keys.RECORDER_FLUSHED,)}
+        rec = Recorder(writer, args.prefix, getattr(args, "keyring", NO_AUTH), lambda k, b: pubs[k].put(b))
 
         def on_signal(signum: int, _frame: FrameType | None) -> None:
             rec.request_stop(signal.Signals(signum).name)

@@ -208,7 +208,8 @@ def run_metadata(sc, shield: str, seed: int, network, source: str, completeness:
             "targets": {str(r.robot_id): [list(r.target), r.target_heading] for r in sc.robots},
             "starts": {str(r.robot_id): [list(r.start), r.heading] for r in sc.robots},
             "robot_params": robot_params(sc, shield), "format_version": FORMAT_VERSION,
-            "log_time": "tick * 1e9 ns" if source == "fleet sim" else "receive time, ns since the Unix epoch",
+            "log_time": ("tick * 1e9 ns + the message index in the tick" if source == "fleet sim"
+                         else "receive time, ns since the Unix epoch"),
             "versions": versions(), "command_line": " ".join(sys.argv), "source": source,
             "created_wall_clock": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     meta.update(extra)

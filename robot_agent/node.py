@@ -18,6 +18,7 @@ from __future__ import annotations
 import enum
 import hashlib
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import replace
 
 from fleet.wire import keys, protocol
@@ -51,7 +52,8 @@ class RobotPhase(enum.Enum):
     STOPPED = "stopped"                          # a stop message came: nothing more is decided
 
 
-def state_digest(state: RobotState, pending: list[bytes], k: int | None = None) -> int:
+def state_digest(state: RobotState, pending: list[bytes], k: int | None = None,
+                 decode: Callable[[bytes], Packet] = decode_packet) -> int:
     """A stable 63-bit digest of the state and the pending packets at the start of tick ``k``.
 
     Absolute ticks are removed as ``fleet sim``'s joint key removes them: the state's counters
@@ -66,7 +68,7 @@ def state_digest(state: RobotState, pending: list[bytes], k: int | None = None) 
     pk: list[object] = []
     for b in pending:
         try:
-            pk.append(canon(b if isinstance(b, Packet) else decode_packet(b)))
+            pk.append(canon(b if isinstance(b, Packet) else decode(b)))
         except PacketError:
             pk.append(b)
     st = replace(state, tick=0, seq=0, memory=tuple((j, canon(p)) for j, p in state.memory))
@@ -74,7 +76,8 @@ def state_digest(state: RobotState, pending: list[bytes], k: int | None = None) 
     return int.from_bytes(hashlib.blake2b(text.encode(), digest_size=8).digest(), "big") >> 1
 
 
-def decode_items(raw: list[Packet | bytes]) -> tuple[list[Packet | bytes], list[Packet]]:
+def decode_items(raw: list[Packet | bytes],
+                 decode: Callable[[bytes], Packet] = decode_packet) -> tuple[list[Packet | bytes], list[Packet]]:
     """(what step() receives: each packet decoded, undecodable bytes kept in place for the core
     to reject, the decoded packets alone for the Decision record).  Items already decoded (the
     authenticated path decodes on arrival, to check the sender) pass as they are."""
@@ -82,7 +85,7 @@ def decode_items(raw: list[Packet | bytes]) -> tuple[list[Packet | bytes], list[
     packets: list[Packet] = []
     for b in raw:
         try:
-            p = b if isinstance(b, Packet) else decode_packet(b)
+            p = b if isinstance(b, Packet) else decode(b)
         except PacketError:
             items.append(b)
             continue
@@ -101,15 +104,18 @@ class RobotNode:
     """One robot's decisions between messages: when to step, what to send, what to withhold."""
 
     def __init__(self, cfg: RobotConfig, start: State, seed: int, realtime: bool,
-                 keyring: Keyring = NO_AUTH, seq0: int = 0, rejoin: int | None = None) -> None:
+                 keyring: Keyring = NO_AUTH, seq0: int = 0, rejoin: int | None = None,
+                 decoding: protocol.Decoding = protocol.PLAIN) -> None:
         """``rejoin``: a restarted controller, which asks the world to rejoin (section 3b) with
-        this nonce (the driver draws it) and starts with an empty memory in the tick it names."""
+        this nonce (the driver draws it) and starts with an empty memory in the tick it names.
+        ``decoding``: how bytes become messages (the in-memory fleet shares one memo)."""
         self.cfg, self.seed, self.realtime = cfg, seed, realtime
+        self._decode, self._decode_packet = decoding
         self.me = me = cfg.robot_id
         self.nonce = rejoin or 0              # the request's nonce (+1 for every later request)
         self.fresh_at: int | None = None      # the tick the world rejoined this controller at
         # sealed messages out, every message and every peer's packet checked in (fleet.wire.auth)
-        self.guard = Guard(keyring, seq0, keys.robot_key(keys.ROBOT_REJECTED, me))
+        self.guard = Guard(keyring, seq0, keys.robot_key(keys.ROBOT_REJECTED, me), clocked=True)
         self._key_of: dict[Source, str] | None = None
         self.phase = RobotPhase.WAITING_FOR_TICK
         self.state = RobotState.initial(*start)
@@ -164,18 +170,25 @@ class RobotNode:
                 self._key_of = {src: k for k, src in self.subscriptions().items()}
             payload = g.open(self._key_of[event.source], event.payload)
             if payload is None:
-                return g.seal(g.report(self.next_tick), self.next_tick)
+                return g.seal(g.report(self.next_tick), self.seal_tick)
             event = Received(event.source, payload, event.key)
         out = self._handle(event, now)
         if not g.enabled:
             return out
         last = isinstance(event, Shutdown)  # the whole tally as it stops: nothing counted goes unreported
-        return g.seal(out + (g.final_report(self.next_tick) if last else g.report(self.next_tick)), self.next_tick)
+        return g.seal(out + (g.final_report(self.next_tick) if last else g.report(self.next_tick)), self.seal_tick)
+
+    @property
+    def seal_tick(self) -> int:
+        """The tick its envelopes carry: a restarted controller's ``next_tick`` is 0 until it
+        rejoins, and its rejoin requests must not look older than the receivers' freshness window
+        (the nemesis found them all ``stale`` at the world once the run was past tick 64)."""
+        return max(self.next_tick, self.latest_tick)
 
     def start(self) -> list[Out]:
         """What goes out before any event: a restarted controller's first rejoin request."""
-        if self.phase is not RobotPhase.REJOINING:
-            return []
+        if self.phase is not RobotPhase.REJOINING or self.guard.enabled:
+            return []  # sealed, it would carry tick 0: stale at the world past tick 64; the first Tick asks
         out = [self._rejoin_request()]
         return self.guard.seal(out, self.next_tick) if self.guard.enabled else out
 
@@ -201,7 +214,7 @@ class RobotNode:
     def _on(self, ev: Received, now: float) -> list[Out]:
         """Record what one message says; only a final inbox under alpha answers at once."""
         try:
-            msg = protocol.decode(ev.payload)
+            msg = self._decode(ev.payload)
         except protocol.MessageError as exc:
             self.bad.reject(f"undecodable {ev.source.value}",
                             f"undecodable {ev.source.value} message: {exc}", now)
@@ -265,7 +278,7 @@ class RobotNode:
         self.finals.add(msg.tick)
         if self.cfg.shield != ALPHA or self.realtime:
             return []
-        d = state_digest(self.state, self.pending, msg.tick + 1)
+        d = state_digest(self.state, self.pending, msg.tick + 1, self._decode_packet)
         return [Out(self.k_digest, protocol.encode(protocol.Digest(msg.tick + 1, self.me, d)))]
 
     def _open_packets(self, sealed: tuple[bytes, ...]) -> list[Packet | bytes]:
@@ -279,7 +292,7 @@ class RobotNode:
             if got is None:
                 continue
             try:
-                p = decode_packet(got.payload)
+                p = self._decode_packet(got.payload)
             except PacketError:
                 out.append(got.payload)  # authentic but malformed: step() rejects it, as before
                 continue
@@ -325,7 +338,7 @@ class RobotNode:
 
     def _step(self, k: int, sensed: State, now: float) -> list[Out]:
         """Steps 1-4: run :func:`step` on everything delivered; send Decision and Command."""
-        items, packets = decode_items(self.pending)
+        items, packets = decode_items(self.pending, self._decode_packet)
         self.pending = []
         self.finals.discard(k - 1)
         # skipped ticks (realtime): no packet of tick k-1 went out, so nothing is announced for k

@@ -369,6 +369,8 @@ def step(cfg: RobotConfig, state: RobotState, inbox: Received, sensed: State,
         reason = _check(cfg, st, me, wanted, know)
     applied = Input.STAY if reason else wanted
     new = _advance(cfg, st, me, applied, know)
+    if any(j == cfg.robot_id for j, _, _ in news.rejoined):  # 3b: a rejoined controller knows no
+        new = replace(new, announced=new.cell)                # one's cell yet: it announces its own
     waiting = (bool(reason) and wanted.is_translation) or (bool(new.trajectory) and not new.yielding)
     packet = Packet(sender=cfg.robot_id, tick=state.tick, seq=new.seq, cell=new.cell,
                     heading=new.heading, next_cell=new.announced, blocked=tuple(sorted(new.blocked)),

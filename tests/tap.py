@@ -75,7 +75,12 @@ def _cli_guard(prefix: str) -> Guard:
     return Guard(load_spec(spec).keyring, seq0=time.time_ns()) if spec else Guard()
 
 
-@dataclass
+# Every Tap whose session is open: conftest closes what a failing test left open, because an
+# unclosed Zenoh session keeps the pytest process alive after the last test.
+OPEN_TAPS: set["Tap"] = set()
+
+
+@dataclass(eq=False)
 class Tap:
     """A Zenoh client on ``prefix`` that keeps every decoded message (``(rel_key, msg)``)."""
 
@@ -92,6 +97,7 @@ class Tap:
         conf = make_config("client", [self.endpoint], credentials=self.credentials)
         conf.insert_json5("connect/timeout_ms", "20000")  # the router may still be starting
         self.session = zenoh.open(conf)
+        OPEN_TAPS.add(self)
         n = len(self.prefix) + 1
         self.sub = self.session.declare_subscriber(keys.full(self.prefix, "**"),
                                                    lambda s: self._on(str(s.key_expr)[n:], s.payload.to_bytes()))
@@ -146,6 +152,9 @@ class Tap:
         self.session.put(keys.full(self.prefix, rel), payload)
 
     def close(self) -> None:
+        if self not in OPEN_TAPS:
+            return
+        OPEN_TAPS.discard(self)
         self.live.undeclare()
         self.sub.undeclare()
         self.session.close()

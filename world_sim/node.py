@@ -1,9 +1,10 @@
 """The world node's sans-IO core: the clock, the monitor and the end of a run, no I/O, no clock.
 
 What: :class:`WorldNode` turns what the world hears (the robots' ``Command``, ``Decision``,
-``Digest`` and step-5 packets, the relay's ``Delivery`` and ``NetemState``, ``Control`` and the
-liveliness of the components) into the world's messages (``Poses``, ``Tick``, ``Event``,
-``Status``, then ``Summary`` and ``Control(stop)``): ``handle(event, now) -> list[Out]``.  It
+``Digest`` and step-5 packets, the relay's ``Delivery`` and ``NetemState``, ``Control``, a realtime
+``TickPeriod`` and the liveliness of the components) into the world's messages (``Poses``,
+``Tick``, ``Event``, ``Status``, a realtime ``TickPeriod`` when it installs one, then ``Summary``
+and ``Control(stop)``): ``handle(event, now) -> list[Out]``.  It
 sequences the ticks (lock-step: ``Delivery(k-1)`` and, under shield alpha, every digest before
 tick k; realtime: a tick every ``tick_s`` and a command deadline half-way through it), executes
 the commands in the world model it was given (:class:`world_sim.model.World`, kinematic or
@@ -32,13 +33,14 @@ from fleet.mission.results import SimResult, end_verdict, percentile
 from fleet.mission.scenario import Scenario
 from fleet.safety.ledger import Ledger
 from fleet.safety.monitor import Violation, check_tick
+from fleet.safety.unknown import UnknownKnowledge
 from fleet.wire import keys, protocol
 from fleet.wire.auth import NO_AUTH, Guard, Keyring, merge_tallies, owners
 from fleet.wire.sansio import ERROR, INFO, WARNING, LogLine, Out, Received, Rejections, Shutdown, Wake
 from netem.settings import deterministic
 from robot_agent.abstraction import Input, State, intended
 from robot_agent.memory import REACH, STRICT
-from robot_agent.packet import Packet, PacketError, decode_packet
+from robot_agent.packet import Packet, PacketError
 from robot_agent.step import ALPHA, BETA
 from world_sim.model import World, WorldTickReport
 
@@ -59,8 +61,10 @@ class Source(enum.Enum):
     REJOIN = "rejoin"
     REJECTED = "rejected"  # a robot's or the relay's authentication tally (protocol.Rejected)
     TICK_PERIOD = "tick period"  # realtime: a new tick period, installed at the next tick boundary
+    FLUSHED = "flushed"  # the recorder's acknowledgement (protocol.Flushed): its back-pressure
 
 
+TICK_SLACK = 8  # how far from the world's tick a robot's message may be (docs/reliability.md)
 ROBOT_SOURCES = (Source.COMMAND, Source.DECISION, Source.DIGEST, Source.REJOIN)  # on robot/I/*
 OTHERS_ARRIVED = "others arrived"  # the end: every robot arrived but the halted ones
 
@@ -84,7 +88,16 @@ class Alive:
     up: bool
 
 
-Event = Received | Alive | Wake | Shutdown
+@dataclass(frozen=True)
+class Halt:
+    """The driver knows robot ``robot``'s controller is dead (``fleet sim --halt``): the world halts
+    it when the next tick starts, as when its liveliness token vanishes, and also before tick 0."""
+
+    robot: int
+    why: str = "controller halted"
+
+
+Event = Received | Alive | Halt | Wake | Shutdown
 
 
 class RunAborted(Exception):
@@ -105,12 +118,16 @@ class WorldClock:
     comeback_s: float = GONE_GRACE_S       # how long a vanished relay (or router) may take to return
     rejoin_wait: float = 0.0               # every other robot arrived: how long halted ones may
                                            # take to rejoin before the run ends
+    record_lag: int | None = None          # lock-step, a recorder required: tick k waits while the
+                                           # live recorder's Flushed tick is < k - record_lag
+    scheduled_faults: bool = False         # fleet sim --halt/--rejoin: faults are due at set ticks, so
+                                           # a repeated joint state proves nothing and halted robots
+                                           # neither end nor hold the run (it ticks to max_ticks)
 
 
 def component_robot(name: str) -> int | None:
     """The robot id of a component name (``robot-3`` -> 3), None for another component."""
-    kind, _, num = name.partition("-")
-    return int(num) if kind == "robot" and num.isdigit() else None
+    return keys.robot_id_of(name)
 
 
 def robot_of(key: str) -> int | None:
@@ -118,10 +135,7 @@ def robot_of(key: str) -> int | None:
     parts = key.split("/")
     if len(parts) != 3 or parts[0] != "robot":
         return None
-    try:
-        return int(parts[1])
-    except ValueError:
-        return None
+    return keys.canonical_id(parts[1])  # int() alone takes " 3", "³" raises, 5000 digits raise
 
 
 def sensed_states(sc: Scenario, report: WorldTickReport) -> dict[int, State]:
@@ -157,8 +171,10 @@ class WorldNode:
 
     def __init__(self, sc: Scenario, shield: str, world: World, kind: str, seed: int,
                  clock: WorldClock, wait_for: Iterable[str] = (), completeness: str = REACH,
-                 keyring: Keyring = NO_AUTH) -> None:
+                 keyring: Keyring = NO_AUTH, decoding: protocol.Decoding = protocol.PLAIN) -> None:
+        """``decoding``: how bytes become messages (the in-memory fleet shares one memo)."""
         self.sc, self.shield, self.world, self.kind, self.clock = sc, shield, world, kind, clock
+        self._decode, self._decode_packet = decoding
         # sealed messages out; only authentic, fresh messages of their key's owner in: a Command
         # is executed only if robot I sealed it for robot/I/cmd (fleet.wire.auth)
         self.guard = Guard(keyring)
@@ -201,6 +217,7 @@ class WorldNode:
         self.halted: dict[int, int] = {}                    # robot -> k_h (docs/semantics.md 3b)
         self.rejoined: dict[int, tuple[tuple[int, int, tuple[int, int]], ...]] = {}  # tick -> rows
         self._init_halting()
+        self._init_durability()
         self.settings: dict | None = None
         self.det = False
         self.seen: set[tuple[int, ...]] = set()
@@ -235,6 +252,8 @@ class WorldNode:
                      keys.REJOIN: Source.REJOIN, keys.TICK_PERIOD_SET: Source.TICK_PERIOD})
         if self.guard.enabled:
             subs.update({keys.ROBOT_REJECTED: Source.REJECTED, keys.RELAY_REJECTED: Source.REJECTED})
+        if self._back_pressure():
+            subs[keys.RECORDER_FLUSHED] = Source.FLUSHED
         return subs
 
     def publications(self) -> list[str]:
@@ -307,7 +326,7 @@ class WorldNode:
     def _names_its_key(self, key: str, payload: bytes) -> bool:
         """An authentic packet must name the robot of its key (else counted ``wrong-sender``)."""
         try:
-            named = decode_packet(payload).sender
+            named = self._decode_packet(payload).sender
         except PacketError:
             return True  # authentic but malformed: handled as before
         if f"robot-{named}" in owners(key):
@@ -343,6 +362,9 @@ class WorldNode:
             self.interrupted = True
         elif isinstance(event, Alive):
             self._on_alive(event, now)
+        elif isinstance(event, Halt):
+            if event.robot in self.states and not (self.end or self.stopped):
+                self._robot_gone(event.robot, event.why)
         elif isinstance(event, Received):
             self.last_progress = now
             self._on(event, now)
@@ -359,6 +381,13 @@ class WorldNode:
             self.alive.add(ev.name)
             if self.gone.pop(ev.name, None) is not None and ev.name == "relay":
                 self._extra += self._republish()  # a restarted relay resyncs on what it hears
+            if ev.name == keys.RECORDER:
+                self._recorder_back()
+            j = component_robot(ev.name)
+            if (j in self.lost or j in self.halted) and self.last_tick is not None and not self.end:
+                # a controller back on the bus (a restarted router): the tick in progress, so it
+                # sees itself halted (now or at the next tick) and asks to rejoin
+                self._extra.append(Out(keys.TICK, self.last_tick))
             return
         self.alive.discard(ev.name)
         started = self.phase is not WorldPhase.WAITING_FOR_COMPONENTS
@@ -379,13 +408,19 @@ class WorldNode:
             self._on_packet(ev.key[n:ev.key.find("/", n)], ev.payload, now)
             return
         try:
-            msg = protocol.decode(ev.payload)
+            msg = self._decode(ev.payload)
         except protocol.MessageError as exc:
             self.bad.reject(f"undecodable {ev.source.value}",
                             f"undecodable {ev.source.value} message: {exc}", now)
             return
         src = ev.source
         if src in ROBOT_SOURCES and not self._from_named(src, ev.key, msg, now):
+            return
+        tick = getattr(msg, "tick", None)
+        if src in ROBOT_SOURCES and isinstance(tick, int) and not self.k - TICK_SLACK <= tick <= self.k + TICK_SLACK:
+            # a robot acts on Tick(k): anything far from k is forged or stale, and kept it would
+            # grow cmds/decisions/digests without bound (_forget only drops ticks below k - 1)
+            self.bad.reject("tick out of window", f"{ev.key}: tick {tick} far from {self.k}", now)
             return
         if src is Source.COMMAND and isinstance(msg, protocol.Command):
             self.cmds.setdefault(msg.tick, {})[msg.robot] = msg.input
@@ -413,6 +448,8 @@ class WorldNode:
             self._on_rejoin(msg)
         elif src is Source.TICK_PERIOD and isinstance(msg, protocol.TickPeriod):
             self._on_tick_period(msg, now)
+        elif src is Source.FLUSHED and isinstance(msg, protocol.Flushed):
+            self.flushed = max(self.flushed, msg.tick)
         else:
             self.bad.reject(f"unexpected on {src.value}",
                             f"unexpected {type(msg).__name__} on {src.value}: dropped", now)
@@ -425,7 +462,7 @@ class WorldNode:
             self.bad.reject("non-numeric robot key", f"packet from a non-numeric robot key {who[:40]!r}", now)
             return
         try:
-            p = decode_packet(data)
+            p = self._decode_packet(data)
         except PacketError as exc:
             self.malformed.add(sender)  # its copies carry nothing any robot can use
             self.bad.reject("malformed packet", f"malformed packet from robot {sender}: {exc}", now)
@@ -463,19 +500,25 @@ class WorldNode:
         """Count the fates of tick ``msg.tick``'s packets and schedule their arrivals for the
         ledger: a copy arrives at tick ``tick + 1 + late`` (late copies only under ``reach``)."""
         res, t = self.result, msg.tick
+        packets, arrivals, floor = self.packets, self.arrivals, self.ledger_next
+        known = t not in self.unknown.ticks  # closed blind: unknown
+        sent = dropped = late_n = withheld = 0  # counted in locals: 4 032 rows a tick at N = 64
         for row in msg.links:
-            i, j, copies, reason = row[:4]
-            late = int(row[4]) if len(row) > 4 else 0
-            if reason in ("withheld", "halted"):
-                self.withheld += 1
+            i, j, copies, reason = row[0], row[1], row[2], row[3]
+            if reason == "withheld" or reason == "halted":
+                withheld += 1
                 continue
-            res.packets_sent += 1
-            res.packets_dropped += copies == 0
-            res.packets_late += reason == "late"
-            p = self.packets.get((i, t))
-            if copies and p is not None:
-                at = max(t + 1 + late, self.ledger_next)  # realtime: a delivery that came late
-                self.arrivals.setdefault(at, {}).setdefault(j, []).extend([p] * copies)
+            sent += 1
+            dropped += copies == 0
+            late_n += reason == "late"
+            p = packets.get((i, t)) if copies and known else None
+            if p is not None:
+                at = max(t + 1 + (int(row[4]) if len(row) > 4 else 0), floor)  # realtime: came late
+                arrivals.setdefault(at, {}).setdefault(j, []).extend([p] * copies)
+        self.withheld += withheld
+        res.packets_sent += sent
+        res.packets_dropped += dropped
+        res.packets_late += late_n
         for key in [key for key in self.packets if key[1] <= t]:
             del self.packets[key]
         self.delivered.add(t)
@@ -492,10 +535,12 @@ class WorldNode:
         for t in sorted(t for t in self.arrivals if t <= k):
             for j, ps in self.arrivals.pop(t).items():
                 arrivals.setdefault(j, []).extend(ps)
-        self.ledger.begin(k, arrivals, self.halted, self.rejoined.pop(k, ()))
+        rejoined = self.rejoined.pop(k, ())
+        self.ledger.begin(k, arrivals, self.halted, rejoined)
+        self.unknown.settle(self.ledger.mem, rejoined)
         self.ledger_next = k + 1
         if exact:
-            return {i: self.ledger.why_not(i, c) for i, c in movers}
+            return {i: self.unknown.judge(self.ledger, k, i, c) for i, c in movers}
         out = {}
         for i, _ in movers:
             d = decs.get(i)
@@ -639,14 +684,16 @@ class WorldNode:
 
     def _recorder_wait(self, now: float) -> bool:
         """Lock-step: hold the next tick while a vanished recorder may still come back (restarts
-        on: ``comeback_s`` above the default), so only the tick in progress goes unrecorded."""
+        on: ``comeback_s`` above the default), so only the tick in progress goes unrecorded, and
+        while a live one lags (``record_lag``, :meth:`_recorder_behind`)."""
         since = self.recorder_gone
-        if self.realtime or since is None or self.clock.comeback_s <= GONE_GRACE_S:
+        if self.realtime:
             return False
-        if keys.RECORDER in self.alive:
-            self.recorder_gone = None
-            return False
-        return now - since < self.clock.comeback_s
+        if since is not None and keys.RECORDER in self.alive:
+            since = self.recorder_gone = None
+        if since is None:
+            return self._recorder_behind(now)
+        return self.clock.comeback_s > GONE_GRACE_S and now - since < self.clock.comeback_s
 
     def _start_tick(self, now: float) -> list[Out]:
         """``Tick(k)`` with the robots halted and rejoined in tick k (docs/semantics.md 3b)."""
@@ -705,7 +752,7 @@ class WorldNode:
 
     def _cycle(self, k: int) -> bool:
         """``fleet sim``'s rule: under deterministic settings a repeated joint state is a deadlock."""
-        if not (self.det and k > 0) or self.halts:  # as fleet sim: no cycle proof with halts
+        if not (self.det and k > 0) or self.halts or self.clock.scheduled_faults:  # as fleet sim: none with halts
             return False
         joint = tuple(self.digests[k][i] for i in self.roster)
         if joint in self.seen:
@@ -736,7 +783,9 @@ class WorldNode:
         out.append(Out(keys.POSES, protocol.encode(self._poses_msg(k + 1, report.poses, after_states))))
         after = {i: s[0] for i, s in after_states.items()}
         last = self._last_decisions(k)  # each robot's latest step before tick k
-        announced = {i: (last[i].next_cell if i in last else None) for i in self.roster}
+        # a controller rejoined in tick k starts afresh: its predecessor's announcement binds no one (3b)
+        announced = {i: (last[i].next_cell if i in last and i not in self.rejoined_now else None)
+                     for i in self.roster}
         why = self._why_not(k, [(i, after[i]) for i in self.roster if after[i] != before[i]], decs)
         found = check_tick(k, before, after, announced, {}, {}, why)
         found += physical_violations(self.sc, k, report, after_states)
@@ -904,7 +953,7 @@ class WorldNode:
         return bool(down) and all(a or i in down for i, a in zip(self.roster, self.result.arrived))
 
     def _park(self, now: float) -> None:
-        if not self._parked():
+        if self.clock.scheduled_faults or not self._parked():
             self.parked_since = None
         elif self.parked_since is None:
             self.parked_since = now
@@ -916,8 +965,9 @@ class WorldNode:
 
     def _parked_wait(self, now: float) -> bool:
         """Lock-step: hold the next tick while a halted robot may still rejoin (True: wait)."""
-        if self.realtime or self.parked_since is None or self.rejoin_req:
-            return False
+        back = any(f"robot-{j}" in self.alive for j in self.to_halt)  # reconnected (a router restart):
+        if self.realtime or self.parked_since is None or self.rejoin_req or back:  # announce its halt,
+            return False                                                    # then it asks to rejoin
         if self._parked_over(now):
             self.end = OTHERS_ARRIVED
             return False
@@ -928,6 +978,7 @@ class WorldNode:
         word that none of its packets will come (the relay's predecessor took them)."""
         if self.last_tick is None or self.phase is WorldPhase.FINISHED:
             return []
+        self._relay_back()
         out = [Out(keys.TICK, self.last_tick)]
         if self.phase in (WorldPhase.WAITING_FOR_DELIVERY, WorldPhase.LAST_DELIVERY) \
                 and self.k - 1 not in self.delivered:
@@ -936,7 +987,65 @@ class WorldNode:
 
     def _halting_summary(self) -> dict:
         return {"halts": [list(h) for h in self.halts], "rejoins": [list(r) for r in self.rejoins],
-                "refused": dict(sorted(self.refusals.counts.items()))}
+                "refused": dict(sorted(self.refusals.counts.items())), **self._durability_summary()}
+
+    # -- what a restart may lose: the recording's back-pressure, a relay's blind tick ----------
+    def _init_durability(self) -> None:
+        self.flushed = -1                     # the recorder's newest acknowledged tick (Flushed)
+        self.recorder_held: set[int] = set()  # ticks whose start waited for the recorder
+        self.lag_off = False                  # the recorder stalled the fleet once: never again
+        self.unknown = UnknownKnowledge(self.roster, self.completeness)  # fleet.safety.unknown
+
+    def _back_pressure(self) -> bool:
+        """Whether ticks wait for the recorder's acknowledgements (lock-step, a recorder required)."""
+        return self.clock.record_lag is not None and not self.realtime and keys.RECORDER in self.required
+
+    def _recorder_back(self) -> None:
+        """A (restarted) recorder is subscribed: it records from the next tick to start on, so
+        the ticks before that one count as acknowledged (they are the gap it will never write)."""
+        started = self.k + (self.phase is WorldPhase.COLLECTING_COMMANDS)
+        self.flushed = max(self.flushed, started - 1)
+
+    def _recorder_behind(self, now: float) -> bool:
+        """Hold tick k while the live recorder acknowledged less than k - record_lag (a recorder
+        gone is not waited for here; one that acknowledges nothing for the stall timeout while its
+        token stays is not waited for again: the fleet never stops for its recording)."""
+        lag = self.clock.record_lag
+        if (not self._back_pressure() or self.lag_off or keys.RECORDER not in self.alive
+                or lag is None or self.flushed >= self.k - lag):
+            return False
+        if self._stalled(now):
+            self.lag_off = True
+            self._say(WARNING, f"world: no Flushed from the recorder past tick {self.flushed} for "
+                               f"{self.clock.stall_timeout:g} s: ticks no longer wait for it")
+            return False
+        self.recorder_held.add(self.k)
+        return True
+
+    def _relay_back(self) -> None:
+        """A relay came back (restarted, or reconnected after a router restart): the copies its
+        predecessor may have handed over unrecorded are unknown knowledge (fleet.safety.unknown).
+        They are the promised ones of every inbox after the last ``Inbox(d)`` a ``Delivery(d)``
+        vouches for, and, when tick k-1's delivery is awaited, every copy of tick k-1."""
+        if self.realtime:
+            return
+        d = max(self.delivered, default=-1)
+        for at in [t for t in self.arrivals if t > d + 1]:
+            for j, ps in self.arrivals.pop(at).items():
+                for p in ps:
+                    self.unknown.copies_unknown(j, p.sender, p.tick)
+        if self.phase in (WorldPhase.WAITING_FOR_DELIVERY, WorldPhase.LAST_DELIVERY) \
+                and self.k - 1 not in self.delivered:
+            self.unknown.tick_unknown(self.k - 1)
+            self._say(WARNING, f"world: tick {self.k - 1}: the relay went away before its delivery; "
+                               "what it delivered is unknown to the monitor")
+
+    def _durability_summary(self) -> dict:
+        rec = None
+        if self._back_pressure():
+            rec = {"lag": self.clock.record_lag, "flushed": self.flushed,
+                   "held_ticks": len(self.recorder_held), "gave_up": self.lag_off}
+        return {"recorder": rec, **self.unknown.summary()}
 
     # -- the end ------------------------------------------------------------------------------
     def _finish(self, now: float) -> list[Out]:

@@ -54,6 +54,7 @@ __all__ = ["RunAborted", "WorldProcess", "add_args", "build_parser", "main", "ru
 log = logging.getLogger("world")
 POLL_S = 0.2  # how often a waiting loop looks at the stop flag
 COMMAND_TIMEOUT_S = 2.0  # lock-step: a frozen robot costs H ticks of this long, then is halted
+MIN_RECORD_LAG = 2  # Flushed(t) comes once Tick(t + 1) is out: tick k can wait for k - 2 at most
 WAKE = Wake()
 
 
@@ -157,6 +158,9 @@ def add_args(p: argparse.ArgumentParser) -> None:
     h.add_argument("--rejoin-wait", type=float, default=0.0, metavar="S",
                    help="when only halted robots are not home, how long to wait for them to "
                         "rejoin before the run ends (default 0)")
+    h.add_argument("--record-lag", type=int, default=None, metavar="L",
+                   help="lock-step with --wait-for recorder: do not start tick k while the recorder's "
+                        f"acknowledged tick is below k - L (L >= {MIN_RECORD_LAG}; default: do not wait)")
     add_scenario_args(p)
     add_connection_args(p)
 
@@ -204,8 +208,16 @@ def halting_of(args: argparse.Namespace) -> dict:
             raise UserError(opt, f"must be a finite number >= 0, got {v}")
     if args.halt_after < 1:
         raise UserError("--halt-after", f"must be at least 1, got {args.halt_after}")
+    check_record_lag(args.record_lag)
     return {"command_timeout": args.command_timeout or None, "halt_after": args.halt_after,
-            "comeback_s": args.comeback_s, "rejoin_wait": args.rejoin_wait}
+            "comeback_s": args.comeback_s, "rejoin_wait": args.rejoin_wait, "record_lag": args.record_lag}
+
+
+def check_record_lag(lag: int | None) -> None:
+    """``--record-lag``: the recorder acknowledges tick t when ``Tick(t + 1)`` reaches it, so tick
+    k can wait for tick k - 2 at the latest (a smaller lag would wait for a Tick not yet sent)."""
+    if lag is not None and lag < MIN_RECORD_LAG:
+        raise UserError("--record-lag", f"must be at least {MIN_RECORD_LAG}, got {lag}")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,7 +1,8 @@
 """``fleet nemesis``: a seeded schedule of faults and an attacker against one ``fleet run``.
 
 It runs ``fleet run --world kinematic --completeness reach --restart on-failure --record`` on a
-random fleet of ``--robots`` robots on ``--map``, kills, freezes and stops its components at world
+fleet of ``--robots`` robots on ``--map`` (by default each with a target far from its start,
+``--mission far``), kills, freezes and stops its components at world
 ticks and puts forged, replayed, wrong-sender, wrong-typed and oversized messages on the bus
 (``fleet.runtime.nemesis``), then prints what it did and what the fleet counted.  The attacker is
 an insider holding robot K's identity on a locked-down bus (mutual TLS), or with ``--open-bus`` a
@@ -26,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("nemesis", help="faults and an attacker against a fleet run, Jepsen style")
     p.add_argument("--robots", type=int, default=16, metavar="N", help="robots (default 16)")
     p.add_argument("--map", default="random-32-32-20.map", help="the map (default random-32-32-20.map)")
+    p.add_argument("--mission", choices=("far", "random"), default="far",
+                   help="far: every robot's target far from its start, so the mission outlasts the schedule "
+                        "(default); random: fleet run's random starts and targets")
     p.add_argument("--seed", type=int, default=0, help="the schedule's and the fleet's seed (default 0)")
     p.add_argument("--faults", type=int, default=6, metavar="K", help="faults to inject (default 6)")
     p.add_argument("--attacks", type=int, default=200, metavar="M", help="attack messages (default 200)")
@@ -52,8 +56,9 @@ def validate(args: argparse.Namespace) -> Options:
         raise UserError("--restart-window", f"must be positive, got {args.restart_window}")
     if args.workdir and not Path(args.workdir).is_dir():
         raise UserError("--workdir", f"{args.workdir}: no such directory")
-    return Options(args.robots, args.seed, args.faults, args.attacks, args.open_bus, args.map,
-                   args.halt_after, args.restart_window)
+    return Options(robots=args.robots, seed=args.seed, faults=args.faults, attacks=args.attacks,
+                   open_bus=args.open_bus, map_name=args.map, mission=args.mission, halt_after=args.halt_after,
+                   restart_window=args.restart_window)
 
 
 def cmd_nemesis(args: argparse.Namespace) -> int:

@@ -42,9 +42,11 @@ from fleet.wire.sansio import Out
 from fleet.wire.bus import Bus, check_prefix, open_bus
 from fleet.wire.errors import UserError
 from fleet.wire.zconfig import check_endpoint, free_port
+from world_sim.process import MIN_RECORD_LAG, check_record_lag
 
 READY_TIMEOUT_S = 30.0
 FOXGLOVE_ADDRESS = "127.0.0.1:8765"
+RECORD_LAG = 2  # --record-lag: the smallest the recorder's acknowledgements allow
 STOP_WAIT_S = 1.0  # after Ctrl-C: how long the world may take to report its partial summary
 FINAL_WAIT_S = 2.0  # after the stop: how long the last tallies of the stopped robots may take to arrive
 RUN_FILE_ENV = "FLEET_RUN_FILE"
@@ -75,6 +77,9 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
                    help="tick length: simulated, and wall clock with --realtime (default 1 s; "
                         "the physics world needs about 1 s for a 0.2 m translation)")
     w.add_argument("--record", metavar="FILE.mcap", help="record the run to MCAP (recorder process)")
+    w.add_argument("--record-lag", type=int, default=RECORD_LAG, metavar="L",
+                   help="with --record (lock-step): tick k waits until the recorder has flushed tick k - L, "
+                        f"so a killed recorder loses at most L + 1 ticks (>= {MIN_RECORD_LAG}; default {RECORD_LAG})")
     w.add_argument("--foxglove", nargs="?", const=FOXGLOVE_ADDRESS, default=None, metavar="HOST:PORT",
                    help=f"watch and tune the run in Foxglove: a WebSocket server (default {FOXGLOVE_ADDRESS})")
     w.add_argument("--foxglove-wait", action="store_true",
@@ -133,14 +138,15 @@ class _Watch:
         bus.subscribe(keys.RELAY_REJECTED, self._tally)
 
     def _tally(self, key: str, data: bytes) -> None:
-        data = self._open(key, data)
+        with self._lock:
+            env = self.guard.gate.open_envelope(key, data)
         try:
-            msg = protocol.decode(data) if data is not None else None
+            msg = protocol.decode(env.payload) if env is not None else None
         except protocol.MessageError:
             return
         if isinstance(msg, protocol.Rejected) and msg.component in owners(key):
-            with self._lock:
-                self.tallies.add(msg)
+            with self._lock:  # the seq tells a restarted component's tallies from its predecessor's
+                self.tallies.add(msg, env.seq if self.guard.enabled else None)
             self.changed.set()
 
     def await_finals(self, names: list[str], timeout_s: float) -> None:
@@ -158,10 +164,12 @@ class _Watch:
             return
         with self._lock:
             per, dups = self.tallies.counts(), self.tallies.duplicates()
-        a.setdefault("rejected", {}).update(per)
-        a["rejected"]["supervisor"] = self.guard.gate.tally()
-        if per:
-            a["duplicates"] = sum(dups.values())
+        a["duplicates"] = max(a.get("duplicates", 0), sum(dups.values()))
+        seen = a.setdefault("rejected", {})
+        for name, counts in per.items():  # per reason the larger: a final may be missing (a crash)
+            old = seen.get(name, {})
+            seen[name] = {r: max(counts.get(r, 0), old.get(r, 0)) for r in sorted({*counts, *old})}
+        seen["supervisor"] = self.guard.gate.tally()
 
     def _event(self, key: str, data: bytes) -> None:
         data = self._open(key, data)
@@ -260,6 +268,7 @@ def validate(args: argparse.Namespace):
         rec = Path(args.record)
         if rec.parent and not rec.parent.exists():
             raise UserError("--record", f"{rec.parent}: no such directory")
+    check_record_lag(args.record_lag)
     return sc, net, max_ticks
 
 
@@ -272,6 +281,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                      policy=RestartPolicy(args.restart, args.max_restarts, args.restart_window))
     sig = _Signals()
     bus: Bus | None = None
+    watch: _Watch | None = None  # unbound if start-up fails after the bus opened
     summary: dict | None = None
     failure = ""
     try:
@@ -314,15 +324,16 @@ def cmd_run(args: argparse.Namespace) -> int:
         names = [n for n in sup.children if n != "router"]
         quick = bool(sig.caught or failure)  # Ctrl-C/SIGTERM: everything ends within 5 s
         sup.stop(names, clean_s=0.3 if quick else 3.0, grace_s=1.5)
-        if bus is not None:  # the last tallies, put as each robot and the relay stopped
+        if watch is not None:  # the last tallies, put as each robot and the relay stopped
             watch.await_finals([n for n in names if _reports(n) and sup.children[n].popen.returncode == 0],
                                0.3 if quick else FINAL_WAIT_S)
+        if bus is not None:
             bus.close()
         if "router" in sup.children:
             sup.stop(["router"], clean_s=0.0, grace_s=0.5 if quick else 1.0)
         sig.restore()
         _forget_run(prefix)
-        summary = _final_summary(summary, sup, watch if bus is not None else None, sc, net, args,
+        summary = _final_summary(summary, sup, watch, sc, net, args,
                                  sig.caught, failure)
         sup.cleanup()
     if summary is not None and bus is not None:
@@ -431,6 +442,8 @@ def _start_components(sup: Supervisor, args: argparse.Namespace, sc, net, endpoi
         sup.start("recorder", "recordings", ["record", *common("recorder"), "--out", args.record,
                                              *ident("recorder")])
     faults = ["--halt-after", str(args.halt_after)] + [a for w in args.wait_for for a in ("--wait-for", w)]
+    if args.record:  # back-pressure: the recording keeps up within --record-lag ticks
+        faults += ["--record-lag", str(args.record_lag)]
     if args.restart == "on-failure":  # the relay or router may come back; a robot may rejoin
         faults += ["--comeback-s", repr(args.restart_window), "--rejoin-wait", repr(args.restart_window)]
     sup.start("world", "world_sim", [*common("world"), "--world", args.world, *(["--gui"] if args.gui else []),

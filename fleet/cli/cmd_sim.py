@@ -1,20 +1,26 @@
-"""``fleet sim`` (the in-process lock-step simulation) and ``fleet scenarios``."""
+"""``fleet sim`` (the node cores in one process, lock-step, kinematic world) and ``fleet scenarios``."""
 from __future__ import annotations
 
 import argparse
 import sys
 
 from fleet.cli.progress import Progress
-from fleet.mission.options import add_scenario_args, check_faults, network_from_args, parse_faults, scenario_from_args
-from fleet.mission.results import default_max_ticks, show_summary
+from fleet.mission.options import (
+    add_scenario_args,
+    check_faults,
+    network_from_args,
+    parse_faults,
+    scenario_from_args,
+)
+from fleet.mission.results import default_max_ticks, exit_status, show_summary
 from fleet.mission.scenario import builtin_names, load_scenario
-from fleet.runtime.sim import FleetSim
+from fleet.runtime.sim import simulate
 from fleet.wire.auth import NONE, SCHEMES
 from fleet.wire.errors import UserError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("sim", help="simulate a fleet in one process (ideal motion, lossy links)")
+    p = sub.add_parser("sim", help="simulate a fleet in one process: the node cores of fleet run on an in-memory bus")
     add_scenario_args(p)
     p.add_argument("--tick-s", type=float, default=1.0, metavar="S",
                    help="tick length: a packet delayed longer misses the next tick (default 1 s, as fleet run)")
@@ -24,8 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a new controller of a halted robot rejoins at TICK (repeatable)")
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
     p.add_argument("--auth", choices=SCHEMES, default=NONE,
-                   help="seal every packet and open every copy per receiver, to measure the cost of "
-                        "fleet run's authentication (default none: one process has no bus to attack)")
+                   help="seal and check every message as fleet run does, to measure the cost of its "
+                        "authentication (default none: one process has no bus to attack)")
     p.add_argument("--record", metavar="FILE.mcap", help="record the run to MCAP")
     p.add_argument("--progress", action="store_true", help="show the progress bar even when not a TTY")
     p.set_defaults(func=cmd_sim)
@@ -56,23 +62,14 @@ def cmd_sim(args: argparse.Namespace) -> int:
         from recordings.writer import open_recorder
         recorder = open_recorder(args.record, sc, args, shield=args.shield, seed=args.seed,
                                  network=net, source="fleet sim")
-    sim = FleetSim(sc, args.shield, net, args.seed, sink=recorder.sink if recorder else None,
-                   completeness=args.completeness, halts=halts, rejoins=rejoins, auth=args.auth)
     bar = Progress(max_ticks, len(sc.robots), force=args.progress and not args.json)
-
-    def tick(s: FleetSim) -> None:
-        r = s.result
-        bar.update(s.tick, sum(t is not None for t in r.arrival_tick.values()), r.packets_dropped,
-                   r.shield_overrides)
-
     try:
-        res = sim.run(max_ticks, on_tick=tick)
+        summary = simulate(sc, args.shield, net, args.seed, max_ticks, completeness=args.completeness,
+                           tick_s=args.tick_s, halts=halts, rejoins=rejoins, auth=args.auth,
+                           recorder=recorder, on_tick=lambda fleet: bar.update(*fleet.progress()))
     finally:
         bar.close()
         if recorder:
             recorder.close()
-    summary = res.summary()
-    if args.auth != NONE:
-        summary["auth"] = sim.auth_summary()
     show_summary(summary, args.json, args.record, sys.stdout)
-    return res.exit_status
+    return exit_status(summary)

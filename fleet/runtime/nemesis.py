@@ -17,10 +17,15 @@ cli``, so it sees every tick) and an attacker session.  The attacker either hold
 identity (``insider``: a compromised robot on a locked-down bus, mutual TLS with certificates of
 ``fleet certs``; the router's ACL confines it to ``robot/K/*``) or is a stranger on ``--open-bus``
 (only the payload authentication stops it).  Steps run in tick order and one at a time: after a
-kill the nemesis waits for the component's liveliness token to come back, so every attack message
-lands on a live receiver, and the expected tally of each receiver is exact: per reason, the
-messages put on the keys it subscribes to since its last incarnation started (a replay of a
-message sent before that incarnation is only an allowance: it never saw the original).
+kill of the relay, the recorder or the router the nemesis waits for its liveliness token to come
+back (the world waits too), so every attack message lands on a live receiver, and the expected tally of each receiver is exact: per reason, the
+messages put on the keys it subscribes to (the summary's tallies span a component's restarts;
+the recorder's, in its last segment, only its last incarnation).  A replay is chosen among the
+messages heard so that its fate is certain at every receiver: ``replay`` where the receiver's
+incarnation took the original, ``stale`` where it was (re)started after the original's tick (a
+restarted gate's floor, ``fleet.wire.auth``); a replay accepted as fresh is a mismatch.  Before
+a fault, every burst has landed and the target has reported it; a killed robot boots while the
+schedule goes on, and only the bursts it would hear wait for it.
 
 The verdict (:class:`Report`): faults per kind, attacks per kind, rejected counts per reason,
 restarts, ticks lost in the recording beyond the recorder's restarts, ticks to detect each fault
@@ -38,15 +43,16 @@ import signal
 import subprocess
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgpack
 import zenoh
 
+from fleet.mission.scenario import largest_component, load_map_file, resolve_mapf_file
 from fleet.runtime.launch import fleet_argv, new_prefix, run_fleet
 from fleet.wire import auth, keys, protocol
 from fleet.wire.zconfig import PUT_LOCKSTEP, free_port, make_config
@@ -58,6 +64,9 @@ FAULTS = ("kill", "freeze", "term")
 ATTACKS = ("forged", "unsigned", "replay", "previous-run", "wrong-sender", "wrong-typed", "oversized")
 SERVICES = ("relay", "recorder", "router")
 OVERSIZED_BYTES = 9 << 20  # over protocol.MAX_MESSAGE_BYTES (8 MiB) and the packet limit (1 MiB)
+LANDED_TICKS = 3           # world ticks after a burst by which every receiver has counted it
+BACK_TICKS = 2             # world ticks after a restarted component's token: it has heard the world
+HISTORY = 48               # sealed messages kept per key, newest first (what a replay may choose from)
 OBSERVER = "cli"           # the observer's identity and token (the world waits for it)
 PREVIOUS_SCENARIO = "paper-n3"  # the earlier run whose messages are replayed (robots 1..3)
 
@@ -97,6 +106,28 @@ def attack_keys(robots: Sequence[int]) -> list[str]:
     return out + [keys.TICK, keys.POSES, keys.MISSED, keys.DELIVERY, keys.CONTROL, keys.NETEM_SET]
 
 
+FAULT_KINDS = (("kill", "robot"), ("kill", "relay"), ("kill", "recorder"), ("kill", "router"), ("freeze", "robot"),
+               ("term", "robot"))
+
+
+def _every_kind(rng: random.Random, robots: Sequence[int], faults: int, kills: Counter,
+                gone: set[str]) -> list[FaultStep]:
+    """With at least as many faults as kinds, one of each kind first, in a seeded order (the
+    term last of all: the run then waits for that robot's rejoin in vain only at its end)."""
+    if faults < len(FAULT_KINDS):
+        return []
+    kinds = list(FAULT_KINDS[:-1])
+    rng.shuffle(kinds)
+    out = []
+    for kind, what in kinds + [FAULT_KINDS[-1]]:
+        target = f"robot-{rng.choice([r for r in robots if f'robot-{r}' not in gone])}" if what == "robot" else what
+        kills[target] += kind == "kill"
+        if kind == "term":
+            gone.add(target)
+        out.append(FaultStep(0, kind, target))
+    return out
+
+
 def _pick_fault(rng: random.Random, robots: Sequence[int], kills: Counter, gone: set[str]) -> FaultStep | None:
     """One fault: a robot (kill 1/2, freeze 1/3, term 1/6) or a service (kill); at most two kills
     of a component (the restart limit is 3 in the window) and nothing for a robot stopped for good."""
@@ -133,26 +164,65 @@ def _attack_key(rng: random.Random, kind: str, robots: Sequence[int], insider: i
     return rng.choice(own_keys(r) if mine else attack_keys([r]))
 
 
-def plan(seed: int, robots: Sequence[int], faults: int, attacks: int, horizon: int,
-         insider: int | None = None, previous: Sequence[int] = (1, 2, 3)) -> list[Step]:
-    """The schedule of ``faults`` faults and about ``attacks`` attack messages (bursts of 4-12;
-    at most 2 oversized ones a burst) at ticks in ``[2, horizon]``, sorted by tick."""
+def plan(seed: int, robots: Sequence[int], faults: int, attacks: int, insider: int | None = None,
+         previous: Sequence[int] = (1, 2, 3)) -> list[Step]:
+    """The schedule of ``faults`` faults and about ``attacks`` attack messages (bursts of 4 to
+    max(12, attacks / 10); at most 2 oversized ones a burst), shuffled together.  A step's ``tick`` is its gap: it runs 1 or
+    2 world ticks after the step before it ended (so the schedule keeps inside the run however
+    fast the ticks go while a robot boots); the first one runs at tick 2 + gap."""
     rng = random.Random(seed)
     steps: list[Step] = []
     kills: Counter = Counter()
     gone: set[str] = set()
-    for _ in range(faults):
-        f = _pick_fault(rng, robots, kills, gone)
+    for f in _every_kind(rng, robots, faults, kills, gone) + [None] * max(0, faults - len(FAULT_KINDS)):
+        f = f or _pick_fault(rng, robots, kills, gone)
         if f is not None:
-            steps.append(FaultStep(rng.randint(3, max(3, horizon)), f.kind, f.target))
+            steps.append(FaultStep(rng.randint(1, 2), f.kind, f.target))
+    in_order = list(steps)
     left = attacks
     while left > 0:
         kind = rng.choice(ATTACKS)
-        n = min(left, 2 if kind == "oversized" else rng.randint(4, 12))
-        steps.append(AttackStep(rng.randint(2, max(2, horizon)), kind,
-                                _attack_key(rng, kind, robots, insider, previous), n))
+        n = min(left, 2 if kind == "oversized" else rng.randint(4, max(12, attacks // 10)))
+        steps.append(AttackStep(rng.randint(1, 2), kind, _attack_key(rng, kind, robots, insider, previous), n))
         left -= n
-    return sorted(steps, key=lambda s: (s.tick, isinstance(s, FaultStep)))
+    rng.shuffle(steps)
+    it = iter(in_order)   # the faults keep their order: nothing after a robot's stop
+    return [next(it) if isinstance(s, FaultStep) else s for s in steps]
+
+
+# --- a mission long enough for the schedule (pure, given the map) -------------------------------
+
+def far_scen(map_name: str, robots: int, seed: int, reach: float = 0.8) -> str:
+    """A MAPF ``.scen`` text whose robots each drive far: seeded distinct starts in the map's
+    largest region, each with a target at least ``reach`` of the way to the free cell farthest
+    from its start (4-neighbour moves).  Random targets let 16 robots arrive in 56-72 ticks,
+    too soon for six faults; these take about 90-100 (``fleet sim``)."""
+    path = resolve_mapf_file(map_name, "--map", ".map")
+    grid = load_map_file(path)
+    comp = largest_component(grid)
+    rng = random.Random(f"nemesis-far:{seed}")
+    starts = rng.sample(sorted(comp), robots)
+    taken, top = set(starts), grid.height - 1
+    lines = ["version 1"]
+    for s in starts:
+        dist = _distances(s, comp)
+        far = max(dist.values())
+        t = rng.choice(sorted(c for c, d in dist.items() if d >= reach * far and c not in taken))
+        taken.add(t)
+        lines.append(f"0\t{path.name}\t{grid.width}\t{grid.height}\t{s[0]}\t{top - s[1]}\t{t[0]}\t{top - t[1]}\t{dist[t]}")
+    return "\n".join(lines) + "\n"
+
+
+def _distances(start: tuple[int, int], free: set[tuple[int, int]]) -> dict[tuple[int, int], int]:
+    """Breadth-first 4-neighbour distances from ``start`` over ``free``."""
+    dist, todo = {start: 0}, deque([start])
+    while todo:
+        x, y = c = todo.popleft()
+        for n in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)):
+            if n in free and n not in dist:
+                dist[n] = dist[c] + 1
+                todo.append(n)
+    return dist
 
 
 # --- who hears what (the subscriptions of world_sim.node, netem.node, robot_agent.node, recorder) --
@@ -196,14 +266,14 @@ def owner_of(key: str) -> str:
 
 @dataclass(frozen=True)
 class Shot:
-    """One attack message: where, what, the reason every receiver must count it under, and for a
-    replay when its original was heard (a receiver started after that never saw it)."""
+    """One attack message: where, what, and the reason its receivers must count it under (a
+    replay: ``replay`` where the receiver took the original, ``stale`` where it started after
+    the original's tick, :meth:`Nemesis._replay_pick` decides per receiver)."""
 
     kind: str
     key: str
     payload: bytes
     reason: str
-    original_at: float | None = None
 
 
 def plausible(key: str, tick: int) -> bytes:
@@ -277,26 +347,27 @@ def _replay(kind: str, key: str, heard: dict[str, tuple[bytes, float]], previous
         rel = key if key in previous else max(previous)
         return Shot(kind, rel, previous[rel], "wrong-run")
     rel = key if key in heard else max(heard, key=lambda r: heard[r][1])
-    data, at = heard[rel]
-    return Shot(kind, rel, data, "replay", at)
+    return Shot(kind, rel, heard[rel][0], "replay")
 
 
 # --- the expected tallies ----------------------------------------------------------------------
 
 @dataclass
 class Ledger:
-    """What each receiver must have counted: ``exact`` per reason, plus an ``allowance`` (replays
-    of messages sent before its current incarnation: it may have accepted them as fresh)."""
+    """What each receiver must have counted: ``exact`` per reason, plus an ``allowance`` only for
+    shots fired in the run's last ticks (a receiver may have stopped before it counted or
+    reported them).  A replay is exact too: a receiver that took its original counts ``replay``,
+    one (re)started after its tick counts ``stale``; a replay accepted as fresh is a mismatch."""
 
     exact: dict[str, Counter] = field(default_factory=dict)
     allowance: dict[str, Counter] = field(default_factory=dict)
     past: dict[str, Counter] = field(default_factory=dict)  # what earlier incarnations were sent
     denied: int = 0   # shots the router's ACL must drop (an insider off its own keys)
 
-    def add(self, shot: Shot, receivers: Sequence[str], born: dict[str, float]) -> None:
-        for r in receivers:
-            maybe = shot.original_at is not None and shot.original_at < born.get(r, 0.0)
-            (self.allowance if maybe else self.exact).setdefault(r, Counter())[shot.reason] += 1
+    def add(self, reasons: dict[str, str], late: bool = False) -> None:
+        """One shot: per receiver the reason it must count it under."""
+        for r, why in reasons.items():
+            (self.allowance if late else self.exact).setdefault(r, Counter())[why] += 1
 
     def forget(self, receiver: str) -> None:
         """A new incarnation of ``receiver`` counts from zero."""
@@ -305,12 +376,12 @@ class Ledger:
         past.update(self.allowance.pop(receiver, Counter()))
 
     def check(self, receiver: str, got: dict[str, int], bound_only: bool = False) -> str | None:
-        """None when ``got`` is the exact tally of the current incarnation (within the allowance),
-        else what differs.  A receiver whose current incarnation was sent nothing may still show
-        its predecessor's last report, and one stopped for good (``bound_only``) may not have
-        reported its last tick: those are only bounded by what they were sent."""
+        """None when ``got`` is the exact tally (within the allowance of the last ticks), else
+        what differs.  The recorder's tally is its last segment's: when that incarnation was sent
+        nothing, the recording may end with a predecessor's, only bounded by what those were
+        sent (``past``); ``bound_only`` bounds any receiver so."""
         lo, extra = self.exact.get(receiver, Counter()), self.allowance.get(receiver, Counter())
-        if bound_only or (not lo and not extra and receiver in self.past):
+        if bound_only or (not lo and receiver in self.past):
             lo, extra = Counter(), lo + extra + self.past.get(receiver, Counter())
         for why in sorted(set(lo) | set(extra) | set(got)):
             if not lo[why] <= got.get(why, 0) <= lo[why] + extra[why]:
@@ -321,10 +392,30 @@ class Ledger:
 
 # --- the bus sessions ----------------------------------------------------------------------------
 
+class Heard(NamedTuple):
+    """A sealed message as a client heard it: the bytes, when (monotonic), the newest world tick
+    it had heard then, and the tick the envelope was sealed with."""
+
+    data: bytes
+    at: float
+    tick: int
+    sealed: int
+
+
+def sealed_tick(data: bytes) -> int | None:
+    """The tick inside an envelope (unverified: only to choose what to replay)."""
+    for n in auth.TAG_BYTES.values():
+        m = auth._parse(data[:-n]) if len(data) > n else None
+        if m is not None:
+            return m[3]
+    return None
+
+
 class Client:
-    """A Zenoh client on the run: it keeps the newest sealed message per key (what an attacker can
-    replay), the world's ``Tick``s and ``Status``, and the liveliness tokens (with the time each
-    came up); optionally it holds a token itself."""
+    """A Zenoh client on the run: it keeps the newest sealed messages per key (what an attacker
+    can replay, :data:`HISTORY` of them), the world's ``Tick``s (and when each came) and
+    ``Status``, the newest authentication tally each robot and the relay put, and the liveliness
+    tokens (with the time each came up); optionally it holds a token itself."""
 
     def __init__(self, endpoint: str, prefix: str, credentials: str | None, token: str | None = None) -> None:
         conf = make_config("client", [endpoint], credentials=credentials)
@@ -332,10 +423,14 @@ class Client:
         self.session = zenoh.open(conf)
         self.prefix, self.cond = prefix, threading.Condition()
         self.heard: dict[str, tuple[bytes, float]] = {}
+        self.history: dict[str, deque[Heard]] = {}
+        self.reports: dict[str, dict[str, int]] = {}
+        self.tick_at: dict[int, float] = {}
         self.ticks: list[protocol.Tick] = []
         self.status: protocol.Status | None = None
         self.alive: dict[str, float] = {}
         self._pubs: dict[str, zenoh.Publisher] = {}
+        self._mine: set[int] = set()   # hashes of what it put: its own shots come back, never replayed
         n = len(prefix) + 1
         self._subs = [self.session.declare_subscriber(keys.full(prefix, "**"),
                                                       lambda s: self._on(str(s.key_expr)[n:], s.payload.to_bytes())),
@@ -355,16 +450,22 @@ class Client:
 
     def _on(self, rel: str, data: bytes) -> None:
         msg = None
-        if rel in (keys.TICK, keys.STATUS):
+        if rel in (keys.TICK, keys.STATUS, keys.RELAY_REJECTED) or keys.topic_of("", rel) == keys.ROBOT_REJECTED:
             try:
                 msg = protocol.decode(auth.peek(data) or data)
             except protocol.MessageError:
                 pass
+        now, sealed = time.monotonic(), sealed_tick(data)
         with self.cond:
-            if auth.peek(data) is not None:
-                self.heard[rel] = (data, time.monotonic())
+            if sealed is not None and hash(data) not in self._mine:
+                self.heard[rel] = (data, now)
+                self.history.setdefault(rel, deque(maxlen=HISTORY)).appendleft(
+                    Heard(data, now, self.last_tick(), sealed))
             if isinstance(msg, protocol.Tick):
                 self.ticks.append(msg)
+                self.tick_at.setdefault(msg.tick, now)
+            elif isinstance(msg, protocol.Rejected):
+                self.reports[msg.component] = dict(msg.counts)
             elif isinstance(msg, protocol.Status):
                 self.status = msg
             self.cond.notify_all()
@@ -378,6 +479,8 @@ class Client:
 
     def put(self, rel: str, payload: bytes) -> None:
         """Put reliably, blocking rather than dropping (so every receiver gets every shot)."""
+        with self.cond:
+            self._mine.add(hash(payload))
         pub = self._pubs.get(rel)
         if pub is None:
             pub = self._pubs[rel] = self.session.declare_publisher(keys.full(self.prefix, rel), **PUT_LOCKSTEP)
@@ -425,15 +528,6 @@ def make_certs(out: Path, robots: int) -> Path:
     return out
 
 
-def sim_horizon(map_name: str, robots: int, seed: int) -> int:
-    """The makespan ``fleet sim`` gives the same fleet: faults and attacks go in its first 60 %."""
-    r = run_fleet(["sim", "--map", map_name, "--robots", str(robots), "--seed", str(seed), "--json"],
-                  timeout=GUARD_S)
-    if r.summary is None:
-        raise RuntimeError(f"fleet sim failed: {r.stderr.strip()}")
-    return max(6, int(0.6 * (r.summary.get("makespan") or r.summary["ticks"])))
-
-
 def capture_previous_run(workdir: Path) -> dict[str, bytes]:
     """A whole earlier run (``paper-n3``, open bus) as an attacker hears it: the newest sealed
     message per key, to replay into the run under attack (each is ``wrong-run`` there)."""
@@ -477,6 +571,7 @@ class Options:
     attacks: int = 200
     open_bus: bool = False
     map_name: str = "random-32-32-20.map"
+    mission: str = "far"          # far: every target far from its start (far_scen); random: fleet run's
     halt_after: int = 3
     restart_window: float = 60.0
     max_ticks: int = 20000
@@ -510,16 +605,26 @@ class Nemesis:
         self.insider = None if opts.open_bus else rng.choice([r for r in self.robots if r <= 3])
         self.rng = random.Random(rng.random())
         self.ledger = Ledger()
-        self.born: dict[str, float] = {}
+        self.deaths: dict[str, tuple[float, int]] = {}   # receiver -> its newest kill (monotonic, tick)
+        self.ups: dict[str, tuple[float, int]] = {}      # receiver -> its newest incarnation's token
+        self.blind: list[tuple[str | None, float, float]] = []  # (who, from, to): it may have missed messages
+        self.down: set[str] = set()        # robots killed whose new incarnation has not heard the world yet
+        self.since: dict[str, int] = {}    # receiver -> the first pending shot of its incarnation
         self.stopped: set[str] = set()     # robots stopped for good (term)
         self.injected: list[Injected] = []
         self.attacks: Counter = Counter()
+        self.pending: list[tuple[int, dict[str, str]]] = []  # (tick fired, receiver -> reason), settled at the end
         self.record = workdir / "nemesis.mcap"
+        self.bursts: list[dict] = []       # what was fired, for nemesis-bursts.json in the workdir
 
     def argv(self, endpoint: str, prefix: str, certs: Path | None) -> list[str]:
         o = self.opts
         bus = ["--open-bus"] if certs is None else ["--tls-dir", str(certs)]
-        return ["run", "--map", o.map_name, "--robots", str(o.robots), "--seed", str(o.seed), "--world", "kinematic",
+        scen: list[str] = []
+        if o.mission == "far":
+            (self.workdir / "far.scen").write_text(far_scen(o.map_name, o.robots, o.seed))
+            scen = ["--scen", str(self.workdir / "far.scen")]
+        return ["run", "--map", o.map_name, *scen, "--robots", str(o.robots), "--seed", str(o.seed), "--world", "kinematic",
                 "--completeness", "reach", "--restart", "on-failure", "--restart-window", repr(o.restart_window),
                 "--halt-after", str(o.halt_after), "--max-ticks", str(o.max_ticks), "--record", str(self.record),
                 "--json", "--listen", endpoint, "--prefix", prefix, "--wait-for", OBSERVER, *bus]
@@ -527,8 +632,7 @@ class Nemesis:
     def run(self) -> "Report":
         o, wd = self.opts, self.workdir
         previous = self.previous if self.previous is not None else capture_previous_run(wd)
-        steps = plan(o.seed, self.robots, o.faults, o.attacks, sim_horizon(o.map_name, o.robots, o.seed),
-                     self.insider)
+        steps = plan(o.seed, self.robots, o.faults, o.attacks, self.insider)
         certs = None if o.open_bus else make_certs(wd / "certs", o.robots)
         endpoint = f"{'tcp' if certs is None else 'tls'}/127.0.0.1:{free_port()}"
         prefix = new_prefix("nemesis")
@@ -566,35 +670,142 @@ class Nemesis:
         return False
 
     def _go(self, steps: list[Step], previous: dict[str, bytes]) -> None:
+        """The steps in order, each ``step.tick`` world ticks after the one before it ended.  A
+        robot's kill does not wait for its restart (it takes many ticks): a burst that robot
+        would hear waits instead, while the faults and the other bursts go on."""
         if not self._until(lambda: self.obs.last_tick() >= 1 and keys.TICK in self.obs.heard):
             return
         self.run_id = auth._parse(self.obs.heard[keys.TICK][0][:-auth.TAG_BYTES[auth.HMAC]])[1]
+        waiting: list[AttackStep] = []
         for step in steps:
-            if not self._until(lambda: self.obs.last_tick() >= step.tick):
+            at = self.obs.last_tick() + step.tick
+            if not self._until(lambda: self.obs.last_tick() >= at):
                 return
-            if self.on_status and self.obs.status is not None:
-                self.on_status(self.obs.status)
+            self._refresh_down()
             if isinstance(step, FaultStep):
                 self._fault(step)
+            elif self._hears_down(step, previous):
+                waiting.append(step)
             else:
                 self._attack(step, previous)
+            waiting = self._fire_ready(waiting, previous)
+        while waiting and self._until(lambda: self._refresh_down() or not any(
+                self._hears_down(w, previous) for w in waiting)):
+            waiting = self._fire_ready(waiting, previous)
 
+    def _fire_ready(self, waiting: list[AttackStep], previous: dict[str, bytes]) -> list[AttackStep]:
+        self._refresh_down()
+        keep = []
+        for step in waiting:
+            if self._hears_down(step, previous):
+                keep.append(step)
+            else:
+                self._attack(step, previous)
+        return keep
+
+    def _hears_down(self, step: AttackStep, previous: dict[str, bytes]) -> bool:
+        """Whether a robot in restart would hear ``step`` (its count would depend on its boot)."""
+        key, old = step.key, attackable(previous)
+        if step.kind == "previous-run" and old and key not in old:
+            key = max(old)   # the key _replay falls back to
+        return bool(self.down & set(receivers_of(key, self.robots)))
+
+    def _refresh_down(self) -> bool:
+        """Robots whose new incarnation is up and has heard the world are no longer down."""
+        with self.obs.cond:
+            for r in list(self.down):
+                t = self.obs.alive.get(r, 0.0)
+                if t > self.deaths[r][0]:
+                    up = self.ups.setdefault(r, (t, self.obs.last_tick()))
+                    if up[0] < t:
+                        up = self.ups[r] = (t, self.obs.last_tick())
+                    if self.obs.last_tick() >= up[1] + BACK_TICKS:
+                        self.down.discard(r)
+        return False
+
+    # -- attacks --------------------------------------------------------------------------------
     def _attack(self, step: AttackStep, previous: dict[str, bytes]) -> None:
-        with self.att.cond:
-            heard = dict(self.att.heard)
-        if step.kind == "replay" and not attackable(heard) or step.kind == "previous-run" and not attackable(previous):
-            return
         allowed = None if self.insider is None else set(keys.puts_of(f"robot-{self.insider}"))
-        for shot in make_shots(step, self.obs.last_tick(), self.run_id, heard, previous, self.robots, self.rng):
+        live = lambda key: [r for r in receivers_of(key, self.robots) if r not in self.stopped]  # noqa: E731
+        reasons: dict[str, str] = {}
+        heard: dict[str, tuple[bytes, float]] = {}
+        original: dict | None = None
+        if step.kind == "replay":
+            got = self._replay_pick(step.key, live, allowed)
+            if got is None:
+                return
+            rel, h, reasons = got
+            heard = {rel: (h.data, h.at)}
+            original = {"key": rel, "heard_tick": h.tick, "sealed_tick": h.sealed}
+        elif step.kind == "previous-run" and not attackable(previous):
+            return
+        shots = make_shots(step, self.obs.last_tick(), self.run_id, heard, previous, self.robots, self.rng)
+        for shot in shots:
             self.att.put(shot.key, shot.payload)
             self.attacks[shot.kind] += 1
+        fired = self.obs.last_tick()
+        self.bursts.append({"tick": fired, "kind": step.kind, "key": step.key, "count": len(shots),
+                            "original": original, "reasons": reasons, "down": sorted(self.down)})
+        for shot in shots:
             if allowed is not None and shot.key not in allowed:
                 self.ledger.denied += 1   # the router's ACL drops it: nobody may count it
                 continue
-            live = [r for r in receivers_of(shot.key, self.robots) if r not in self.stopped]
-            self.ledger.add(shot, live, self.born)
+            self.pending.append((fired, {r: reasons.get(r, shot.reason) for r in live(shot.key)}))
+
+    def _replay_pick(self, key: str, live: Callable[[str], list[str]],
+                     allowed: set[str] | None) -> tuple[str, Heard, dict[str, str]] | None:
+        """The newest message heard on ``key`` (else on another key) whose fate at each receiver
+        is certain: ``replay`` where that incarnation took the original, ``stale`` where it was
+        (re)started after the original's tick (its gate's floor, fleet.wire.auth)."""
+        with self.att.cond:
+            history = {k: list(v) for k, v in self.att.history.items() if k in attackable(self.att.history)}
+        now = self.obs.last_tick()
+        order = [key] + sorted((k for k in history if k != key), key=lambda k: -history[k][0].at)
+        for rel in order:
+            receivers = [] if allowed is not None and rel not in allowed else live(rel)
+            if self.down & set(receivers):
+                continue     # a robot booting may or may not hear it
+            for h in history.get(rel, []):
+                if now - h.sealed > auth.WINDOW_TICKS // 2:
+                    break    # older ones may be stale by the window: not certain
+                fate = {r: self._fate(r, h) for r in receivers}
+                if None not in fate.values():
+                    return rel, h, fate  # type: ignore[return-value]
+        return None
+
+    def _fate(self, r: str, h: Heard) -> str | None:
+        """How receiver ``r``'s current incarnation counts a replay of ``h`` (None: uncertain)."""
+        if any(who in (None, r) and t0 <= h.at <= t1 for who, t0, t1 in self.blind):
+            return None        # it may never have had the original (frozen, or the router was down)
+        death, up = self.deaths.get(r), self.ups.get(r)
+        if death is None or up is not None and up[0] > death[0] and h.at > up[0] and h.tick >= up[1] + BACK_TICKS:
+            return "replay"    # its incarnation took the original
+        if h.at < death[0] and h.sealed < death[1] - auth.SYNC_SLACK_TICKS - 1:
+            return "stale"     # below the floor of any incarnation started after the kill
+        return None
+
+    def _settle(self, ticks: int) -> None:
+        """Into the ledger: the receivers count and report within a tick or two, so a burst fired
+        fewer than LANDED_TICKS before the run's end may be missing from the summary (only bounded)."""
+        for fired, reasons in self.pending:
+            self.ledger.add(reasons, late=fired + LANDED_TICKS > ticks)
+
+    # -- faults ---------------------------------------------------------------------------------
+    def _landed(self, target: str) -> None:
+        """Before a fault: every burst fired has been counted (LANDED_TICKS), and the target, if it
+        reports its tally, has reported what its incarnation was sent (nothing dies uncounted)."""
+        last = max((f for f, _ in self.pending), default=-10)
+        self._until(lambda: self.obs.last_tick() >= last + LANDED_TICKS and target not in self.down)
+        if target == auth.RELAY or target.startswith("robot-"):
+            want: Counter = Counter()
+            for _, reasons in self.pending[self.since.get(target, 0):]:
+                if target in reasons:
+                    want[reasons[target]] += 1
+            if want:
+                self._until(lambda: self.obs.reports.get(target) == dict(want))
 
     def _fault(self, step: FaultStep) -> None:
+        self._landed(step.target)
         pid = child_pid(self.p.pid, step.target)
         if pid is None:
             return
@@ -613,20 +824,40 @@ class Nemesis:
             finally:
                 os.kill(pid, signal.SIGCONT)
             self._until(lambda: step.target in self.obs.alive)
+            back = self.obs.last_tick() + BACK_TICKS
+            self._until(lambda: self.obs.last_tick() >= back)
+            self.blind.append((step.target, t, time.monotonic()))  # what it was sent meanwhile may be lost
         else:
             os.kill(pid, signal.SIGTERM)
             self.stopped.add(step.target)
             self._until(lambda: step.target not in self.obs.alive)
 
     def _after_kill(self, target: str, t: float, before: set[str], tick: int) -> None:
-        """Wait for the restarted component's token (the router: every token and two more ticks),
-        so that what follows lands on live receivers; a new incarnation counts from zero."""
+        """A new incarnation counts from zero and remembers nothing.  A robot goes on booting
+        while the schedule goes on (it is ``down``); the relay and the recorder stall the world
+        until they are back, so the nemesis waits for them (and the router: every token)."""
         if target == "router":
-            self._until(lambda: self.obs.last_tick() >= tick + 2 and before <= set(self.obs.alive))
+            self._until(lambda: self.obs.last_tick() >= tick + BACK_TICKS and before <= set(self.obs.alive))
+            start = self.obs.tick_at.get(tick - 1, t)
+            self.blind.append((None, start, time.monotonic()))  # messages in flight were lost
+            return
+        self.deaths[target], self.since[target] = (t, tick), len(self.pending)
+        if target.startswith("robot-"):
+            self.down.add(target)
             return
         if self._until(lambda: self.obs.alive.get(target, 0.0) > t):
-            self.born[target] = self.obs.alive[target]
-            self.ledger.forget(target)
+            self.ups[target] = (self.obs.alive[target], self.obs.last_tick())
+            if target == keys.RECORDER:  # its tally is its last segment's; the summary's span the run
+                self._settle_recorder()
+            back = self.obs.last_tick() + BACK_TICKS  # it has heard a Tick: its envelopes carry the run's tick
+            self._until(lambda: self.obs.last_tick() >= back)
+
+    def _settle_recorder(self) -> None:
+        """A new recorder counts from zero: what its predecessors were sent is only a bound."""
+        for _, reasons in self.pending:
+            why = reasons.pop(keys.RECORDER, None)
+            if why is not None:
+                self.ledger.past.setdefault(keys.RECORDER, Counter())[why] += 1
 
     def _halted_from(self, robot: int, tick: int) -> int | None:
         """The first ``k_h >= tick`` a ``Tick`` lists ``robot`` halted from (None: not yet)."""
@@ -634,15 +865,20 @@ class Nemesis:
         return min(got) if got else None
 
     def _report(self, steps: list[Step]) -> "Report":
+        (self.workdir / "nemesis-bursts.json").write_text(json.dumps(
+            {"bursts": self.bursts, "deaths": self.deaths, "ups": self.ups, "blind": self.blind}, indent=1))
         summary = _last_json(self.workdir / "fleet-run.out")
+        self._settle(int((summary or {}).get("ticks", 0)))
         faults = (summary or {}).get("faults", [])
         for f in self.injected:
-            if f.target.startswith("robot-") and f.kind != "term":
+            if f.target.startswith("robot-"):  # killed, frozen or stopped: the tick it is halted from
                 f.detected = self._halted_from(int(f.target[6:]), f.tick)
             else:
                 f.detected = next((x["tick"] for x in faults if x["pid"] == f.pid), None)
         return Report(self.opts, self.insider, steps, self.injected, self.attacks, self.ledger, summary,
-                      self.stopped, recorded_tally(self.record), tick_gaps(self.record), verify(self.record),
+                      self.stopped, recorded_tally(self.record),
+                      tick_gaps(self.record, int((summary or {}).get("ticks", 0)),
+                                [f.tick for f in self.injected if f.target == keys.RECORDER]), verify(self.record),
                       (self.workdir / "fleet-run.err").read_text(errors="replace")[-4000:])
 
 
@@ -666,20 +902,21 @@ def recorded_tally(path: Path) -> dict[str, int] | None:
     return got
 
 
-def tick_gaps(path: Path) -> dict[str, Any]:
-    """The world ticks missing from the recording, split into those inside a recorder restart
-    (between the last tick of a segment and the first of the next) and the rest."""
+def tick_gaps(path: Path, ticks: int, recorder_kills: Sequence[int] = ()) -> dict[str, Any]:
+    """The world ticks ``0..ticks-1`` missing from the recording, split into those inside a
+    recorder restart (between the last tick of a segment and the first of the next, or after the
+    last segment when the recorder was killed and the run ended before it came back) and the rest."""
     per = []
     for seg in segments(path) if path.exists() else []:
-        ticks = sorted({protocol.decode(m.data).tick for m in scan_file(seg).messages if m.topic == keys.TICK})
-        per.append(ticks)
-    seen = sorted({k for t in per for k in t})
-    if not seen:
-        return {"segments": len(per), "recorded": 0, "in_restarts": [], "beyond": []}
+        per.append(sorted({protocol.decode(m.data).tick for m in scan_file(seg).messages if m.topic == keys.TICK}))
+    seen = {k for t in per for k in t}
+    last = max(seen, default=-1)
     gaps = [(a[-1], b[0]) for a, b in zip(per, per[1:]) if a and b]
-    missing = sorted(set(range(0, seen[-1] + 1)) - set(seen))
+    if any(k >= last - 1 for k in recorder_kills):   # killed at the end: it never came back
+        gaps.append((last, ticks))
+    missing = sorted(set(range(ticks)) - seen)
     inside = [k for k in missing if any(lo < k < hi for lo, hi in gaps)]
-    return {"segments": len(per), "recorded": len(seen), "last": seen[-1], "in_restarts": inside,
+    return {"segments": len(per), "recorded": len(seen), "in_restarts": inside,
             "beyond": [k for k in missing if k not in inside]}
 
 
@@ -723,7 +960,7 @@ class Report:
             if n not in got and (self.ledger.exact.get(n) or n == keys.RECORDER):
                 out.append(f"{n}: no tally")
                 continue
-            bad = self.ledger.check(n, got.get(n, {}), bound_only=n in self.stopped)
+            bad = self.ledger.check(n, got.get(n, {}))
             if bad:
                 out.append(bad)
         if got.get("supervisor"):

@@ -1,9 +1,19 @@
-"""The in-process fleet simulation: N robots in lock-step, ideal motion, per-link packet loss.
+"""``fleet sim``: the node cores in one process, and FleetSim, the independent reference model.
 
-Every robot runs the same pure :func:`robot_agent.step.step` as the robot processes; packets go
-through :class:`netem.loss.LossNetwork`, the model the relay uses.  Each tick emits the messages
-the multi-process runtime puts on Zenoh (to an optional ``sink(topic_key, payload, tick)``), so a
-``fleet sim --record`` file has the same channels as a ``fleet run --record`` file.
+:func:`simulate` is ``fleet sim``: it runs :class:`fleet.runtime.inmemory.InMemoryFleet`, the world
+(kinematic), relay, robot and recorder cores of ``fleet run`` on an in-memory bus, so a simulation
+and a lock-step ``fleet run --world kinematic`` agree by construction; :func:`sim_summary` keeps
+the fields ``fleet sim --json`` has always printed.
+
+:class:`FleetSim` is the reference model the cores are checked against: N robots in lock-step,
+ideal motion, the same pure :func:`robot_agent.step.step`, per-link loss through
+:class:`netem.loss.LossNetwork` (the relay's model), the monitor and the ledger, in one loop with
+no bus, no codec and no node core.  It stays because it is independent of the cores (the tests
+compare the two on every scenario, rule, drop rate, fault and random fleet), because the tests
+and benchmarks step it tick by tick, swap its ``step`` (a careless shield for ``fleet verify``'s
+tests, a timed one for ``fleet bench fleet``) and read its state, and because ``fleet check``
+mirrors its tick.  Each tick emits the messages the multi-process runtime puts on Zenoh (to an
+optional ``sink(topic_key, payload, tick)``).
 
 With ``auth`` (``hmac`` or ``ed25519``, :mod:`fleet.wire.auth`) every robot seals its packet
 once and every receiver opens each copy with its own :class:`fleet.wire.auth.Gate` before its
@@ -20,10 +30,18 @@ from dataclasses import replace
 from fleet.mission.configs import robot_configs
 from fleet.mission.results import Fault, SimResult, end_verdict
 from fleet.mission.scenario import Scenario
+from fleet.runtime.inmemory import InMemoryFleet
 from fleet.safety.ledger import Ledger
 from fleet.safety.monitor import check_tick
 from fleet.wire import keys, protocol
-from fleet.wire.auth import NONE, Sealer, make_keyrings, merge_tallies, robot_name, shared_gates
+from fleet.wire.auth import (
+    NONE,
+    Sealer,
+    make_keyrings,
+    merge_tallies,
+    robot_name,
+    shared_gates,
+)
 from fleet.wire.records import decision_message
 from netem.loss import LossNetwork, fan_out, merge_arrivals
 from netem.settings import deterministic
@@ -247,4 +265,30 @@ class FleetSim:
         return res
 
 
-__all__ = ["FleetSim", "Sink"]
+SIM_FIELDS = tuple(SimResult("", 0, "", 0.0, 0).summary())  # what fleet sim --json prints
+
+
+def sim_summary(summary: dict, auth: str = NONE) -> dict:
+    """The ``fleet sim`` summary of a world's summary: the fields of :meth:`SimResult.summary`
+    (the world's extras, fleet run's ``paths``, ``final`` or the fake clock's ``wall_s``, are not
+    fleet sim's), and ``auth`` when authentication was on."""
+    out = {k: summary[k] for k in SIM_FIELDS}
+    if auth != NONE:
+        out["auth"] = summary["auth"]
+    return out
+
+
+def simulate(sc: Scenario, shield: str, network: LossNetwork, seed: int, max_ticks: int,
+             completeness: str = REACH, tick_s: float = 1.0, halts: tuple[Fault, ...] = (),
+             rejoins: tuple[Fault, ...] = (), auth: str = NONE, recorder=None,
+             on_tick: Callable[[InMemoryFleet], None] | None = None) -> dict:
+    """One ``fleet sim`` run: the node cores on the in-memory bus (``recorder``: an open
+    :class:`recordings.writer.McapRecorder`, written by the recorder core and closed); the
+    :func:`sim_summary` of the world's summary."""
+    fleet = InMemoryFleet(sc, shield, completeness, seed, network, max_ticks=max_ticks, tick_s=tick_s,
+                          recorder=recorder, halts=halts, rejoins=rejoins, auth_scheme=auth,
+                          on_tick=on_tick)
+    return sim_summary(fleet.run(), auth)
+
+
+__all__ = ["SIM_FIELDS", "FleetSim", "Sink", "sim_summary", "simulate"]

@@ -77,6 +77,8 @@ RUN_ID_BYTES = 16
 WINDOW_TICKS = 64              # freshness memory: ticks kept per sender behind its newest
 MAX_PER_TICK = 1 << 15         # messages one sender may put in one tick (the relay's realtime inboxes)
 SUPERVISOR, WORLD, RELAY, RECORDER, CLI, FOXGLOVE = "supervisor", "world", "relay", keys.RECORDER, "cli", "foxglove"
+SYNC_SLACK_TICKS = 2          # a clocked gate takes clocked senders' envelopes from its first world tick minus this
+UNCLOCKED = frozenset((SUPERVISOR, CLI, FOXGLOVE))  # they seal commands with no tick of the run (cli: 0)
 REASONS = ("malformed", "wrong-run", "wrong-sender", "unknown-sender", "bad-mac", "replay", "stale",
            "flood")
 
@@ -99,6 +101,7 @@ def _matches(pattern: str, key: str) -> bool:
 
 
 _OWNERS: dict[str, frozenset[str]] = {}
+MAX_OWNER_KEYS = 1 << 16  # a fleet has about 10 keys per robot
 
 
 def owners(key: str) -> frozenset[str]:
@@ -107,12 +110,15 @@ def owners(key: str) -> frozenset[str]:
     if got is None:
         out = {c for c, pats in keys.PUTS.items() if any(_matches(p, key) for p in pats)}
         parts = key.split("/")
-        if len(parts) == 3 and parts[0] == "robot" and parts[1].isdigit():
+        rid = keys.canonical_id(parts[1]) if len(parts) == 3 and parts[0] == "robot" else None
+        if rid is not None:
             if f"robot/*/{parts[2]}" != keys.DELIVERED:  # every robot key but its inbox is its own
-                out.add(robot_name(int(parts[1])))
+                out.add(robot_name(rid))
         elif len(parts) == 2 and parts[0] in (WORLD, RELAY):  # world/* and relay/*
             out.add(parts[0])
-        got = _OWNERS[key] = frozenset(out)
+        got = frozenset(out)
+        if got and len(_OWNERS) < MAX_OWNER_KEYS:  # only keys someone may put on, and boundedly:
+            _OWNERS[key] = got                     # attacker-chosen keys never grow the cache
     return got
 
 
@@ -176,7 +182,7 @@ def _verified_by(name: str, names: Iterable[str]) -> list[str]:
     robots = [n for n in names if robot_of(n) is not None]
     if robot_of(name) is not None:  # foxglove: its Control on fleet/control is not a forgery
         return robots + [n for n in (WORLD, RELAY, SUPERVISOR, FOXGLOVE) if n in names]
-    need = {RELAY: robots + [WORLD, SUPERVISOR, CLI, FOXGLOVE], WORLD: robots + [RELAY, SUPERVISOR, FOXGLOVE],
+    need = {RELAY: robots + [WORLD, SUPERVISOR, CLI, FOXGLOVE], WORLD: robots + [RELAY, SUPERVISOR, FOXGLOVE, RECORDER],
             SUPERVISOR: robots + [WORLD, RELAY], CLI: [RELAY]}  # the supervisor: the robots' final tallies
     return [n for n in need.get(name, names) if n in names]
 
@@ -312,14 +318,17 @@ class VerifyCache:
 
 class _Window:
     """One sender's freshness memory: the newest tick, and per tick the seqs seen (with a tag
-    prefix, to tell an identical copy from a forged reuse).  Ticks older than ``newest - window``
-    are dropped every ``window`` ticks, so at most ``2 * window`` ticks are ever held."""
+    prefix, to tell an identical copy from a forged reuse) as a ``seq -> tag`` dict; with a
+    shared cache, the one cached :class:`_Entry` while a tick has one message (no allocation on
+    the hot path; the entry is the cache's, so no payload is copied).
+    Ticks older than ``newest - window`` are dropped every ``window`` ticks, so at most
+    ``2 * window`` ticks are ever held."""
 
     __slots__ = ("newest", "swept", "ticks")
 
     def __init__(self, tick: int) -> None:
         self.newest = self.swept = tick
-        self.ticks: dict[int, dict[int, bytes]] = {}
+        self.ticks: dict[int, _Entry | dict[int, bytes]] = {}
 
     def advance(self, tick: int, window: int) -> None:
         self.newest = tick
@@ -363,7 +372,14 @@ class Gate:
     """
 
     def __init__(self, ring: Keyring, window: int = WINDOW_TICKS, max_per_tick: int = MAX_PER_TICK,
-                 cache: VerifyCache | None = None) -> None:
+                 cache: VerifyCache | None = None, clocked: bool = False) -> None:
+        """``clocked``: a component that may (re)start mid-run (a robot, the relay, the recorder)
+        and so has no memory of what came before it: it takes an envelope of the world, a robot,
+        the relay or the recorder only if sealed at or after ``floor``, its first world tick minus
+        :data:`SYNC_SLACK_TICKS` (else ``stale``; before that first world envelope, none of
+        theirs, counted apart as ``unsynced``).
+        A replay of a message sent before it started is then ``stale``, never fresh
+        (docs/security.md, "Restarted receivers")."""
         if cache is not None and cache.material != material(ring):
             raise ValueError("a VerifyCache is shared only by gates of the same key material")
         self.ring, self.window, self.max_per_tick = ring, window, max_per_tick
@@ -373,11 +389,16 @@ class Gate:
         self._tag = TAG_BYTES.get(ring.scheme, 0)
         self._verify = _verifiers(ring)
         self._cache = cache if self._verify is not None else None
+        self._entries = self._cache.entries if self._cache is not None else None
         self._inbox_senders = frozenset(n for n in ring.verify if robot_of(n) is not None)  # whose packets it opens
         self._win: dict[str, _Window] = {}
         self._run_id = ring.run_id
         self._prefixes: dict[str, bytes] = {}                 # key -> what the tag covers first
         self._inbox_prefix: dict[str, bytes | None] = {}      # sender -> its packet key's prefix
+        self.clocked = clocked
+        self.clock = -1                   # the newest tick of an accepted world envelope (-1: none yet)
+        self.floor: int | None = None     # clocked: the oldest tick taken from a clocked sender
+        self.unsynced = 0                 # clocked: envelopes dropped before the first world envelope
 
     @property
     def enabled(self) -> bool:
@@ -413,22 +434,22 @@ class Gate:
             return Opened("", 0, 0, data)
         if type(data) is not bytes:
             data = bytes(data) if isinstance(data, (bytearray, memoryview)) else b""
-        cache = self._cache
-        entry = cache.entries.get(data) if cache is not None else None
+        entries = self._entries
+        entry = entries.get(data) if entries is not None else None
         if entry is None:
             entry = self._verified(None, data)
             if entry is None:
                 return None
-            if cache is not None:
-                cache.put(data, entry)
+            if entries is not None:
+                self._cache.put(data, entry)  # type: ignore[union-attr]
             return self._fresh(entry, True)
-        run_id, sender, tick, seq, tag16, opened = entry
+        run_id, sender, tick, _, _, opened = entry
         if run_id != self._run_id or sender not in self._inbox_senders:  # this receiver's run and senders
             return self._refuse(entry)
         w = self._win.get(sender)
         if w is not None and tick > w.newest and tick - w.swept < self.window:
             w.newest = tick  # the common case, a sender's next tick: no tick above newest is held
-            w.ticks[tick] = {seq: tag16}
+            w.ticks[tick] = entry
             self.accepted += 1
             return opened
         return self._fresh(entry, True)
@@ -447,7 +468,28 @@ class Gate:
         if type(data) is not bytes:
             data = bytes(data) if isinstance(data, (bytearray, memoryview)) else b""
         entry = self._verified(key, data)
-        return None if entry is None else self._fresh(entry, False)
+        got = None if entry is None else self._fresh(entry, False)
+        if got is not None and got.sender == WORLD and got.tick > self.clock:
+            self.clock = got.tick
+        return got
+
+    def _unvouched(self, sender: str, tick: int) -> bool:
+        """Clocked: whether an envelope of ``sender`` sealed at ``tick`` predates what this
+        incarnation can vouch for (the first world envelope sets the floor), counted: ``stale``
+        below the floor; before the floor, ``unsynced`` apart from the rejections (it is the
+        traffic of the tick the component joined in, such as the relay's inbox for a robot
+        restarted between Poses and Tick, not an attack)."""
+        if sender in UNCLOCKED:
+            return False
+        if self.floor is None:
+            if sender != WORLD:
+                self.unsynced += 1
+                return True
+            self.floor = tick - SYNC_SLACK_TICKS
+        if tick < self.floor:
+            self.count("stale")
+            return True
+        return False
 
     def _verified(self, key: str | None, data: bytes) -> _Entry | None:
         """Parse, then run id, sender (``key`` None: a packet inside an Inbox), tag; None counted."""
@@ -486,8 +528,9 @@ class Gate:
             got = self._inbox_prefix.get(sender, b"")
             if got == b"":
                 rid = robot_of(sender)
-                got = self._inbox_prefix[sender] = (None if rid is None else
-                                                    self._key_prefix(keys.robot_key(keys.PACKET, rid)))
+                got = None if rid is None else self._key_prefix(keys.robot_key(keys.PACKET, rid))
+                if len(self._inbox_prefix) < MAX_OWNER_KEYS:  # senders are attacker-chosen: bounded
+                    self._inbox_prefix[sender] = got
             return got
         if sender not in owners(key):
             return None
@@ -496,12 +539,16 @@ class Gate:
     def _key_prefix(self, key: str) -> bytes:
         got = self._prefixes.get(key)
         if got is None:
-            got = self._prefixes[key] = DOMAIN + key.encode() + b"\x00"
+            got = DOMAIN + key.encode() + b"\x00"
+            if len(self._prefixes) < MAX_OWNER_KEYS:  # keys are attacker-chosen: bounded
+                self._prefixes[key] = got
         return got
 
     def _fresh(self, e: _Entry, dup_ok: bool) -> Opened | None:
         """The freshness window: ``(sender, tick, seq)`` never seen, ``tick`` not too old."""
         sender, tick, seq = e.sender, e.tick, e.seq
+        if self.clocked and self._unvouched(sender, tick):
+            return None
         w = self._win.get(sender)
         if w is None:
             w = self._win[sender] = _Window(tick)
@@ -511,10 +558,12 @@ class Gate:
             self.count("stale")
             return None
         seqs = w.ticks.get(tick)
-        if seqs is None:
-            w.ticks[tick] = {seq: e.tag16}
+        if seqs is None:  # the first of this sender and tick: a shared cache's entry stands for it
+            w.ticks[tick] = e if self._entries is not None else {seq: e.tag16}  # (else no payload kept)
             self.accepted += 1
             return e.opened
+        if type(seqs) is not dict:  # a second one: from now on a seq -> tag map
+            seqs = w.ticks[tick] = {seqs.seq: seqs.tag16}
         old = seqs.get(seq)
         if old is not None:
             if dup_ok and old == e.tag16:
@@ -551,11 +600,17 @@ def shared_gates(rings: Mapping[str, Keyring]) -> dict[str, Gate]:
 class Guard:
     """One node's authentication: seals what it puts, opens what it receives (its :class:`Gate`),
     and reports its tally on ``report_key`` (a ``protocol.Rejected``) at most once per tick, only
-    when it changed.  With the ``none`` keyring every method is the identity."""
+    when it changed.  With the ``none`` keyring every method is the identity.
 
-    def __init__(self, ring: Keyring = NO_AUTH, seq0: int = 0, report_key: str | None = None) -> None:
+    It seals with at least the newest world tick its gate accepted, so a (re)started node whose
+    own tick counter starts at 0 never puts envelopes that look older than the receivers' window;
+    a ``clocked`` guard (its gate is clocked) reports nothing before it heard the world: the tally
+    waits, counted, for the first report after that."""
+
+    def __init__(self, ring: Keyring = NO_AUTH, seq0: int = 0, report_key: str | None = None,
+                 clocked: bool = False) -> None:
         self.ring, self.report_key = ring, report_key
-        self.gate, self.sealer = Gate(ring), Sealer(ring, seq0)
+        self.gate, self.sealer = Gate(ring, clocked=clocked), Sealer(ring, seq0)
         self._reported: int | None = None
 
     @property
@@ -570,13 +625,15 @@ class Guard:
         """Every message to put, sealed for its key (unchanged under ``none``)."""
         if not self.ring.enabled:
             return outs
-        seal = self.sealer.seal
+        seal, tick = self.sealer.seal, max(tick, self.gate.clock)
         return [Out(k, seal(k, p, tick)) for k, p in outs]
 
     def report(self, tick: int) -> list[Out]:
         """The tally as one ``Rejected`` message, when it changed and none went out this tick."""
         g = self.gate
         if not (self.ring.enabled and self.report_key and g.changed and tick != self._reported):
+            return []
+        if g.clocked and g.clock < 0:  # not before it knows the run's tick (it would look stale)
             return []
         g.changed, self._reported = False, tick
         msg = protocol.Rejected(self.ring.me, tick, g.tally(), g.duplicates)
@@ -612,21 +669,31 @@ class Tallies:
     them on ``robot/*/rejected`` and ``relay/rejected``.
 
     A component's counts only grow within one process; a restarted one starts again from zero, so
-    when a tally follows a ``final`` one, or any count went down, the earlier incarnation's last
-    tally is banked and added: :meth:`counts` is the whole run's.  Pure: the caller opens,
-    decodes and checks the sender (the component must own the key).
+    when a tally follows a ``final`` one, or any count went down, or its envelope's ``seq`` is not
+    a little above the previous one's (a process starts its seqs at a random or clock value, a
+    jump no incarnation makes between two of its reports; the nemesis found a restarted relay
+    whose counts had all grown past its predecessor's), the earlier incarnation's last tally is
+    banked and added: :meth:`counts` is the whole run's.  Pure: the caller opens, decodes and
+    checks the sender (the component must own the key).
     """
 
+    SEQ_SPAN = 1 << 24  # at most this many messages between two reports of one incarnation
+
     def __init__(self) -> None:
+        self.seqs: dict[str, int] = {}
         self.newest: dict[str, protocol.Rejected] = {}
         self.banked: dict[str, Counter[str]] = {}
         self.banked_dups: Counter[str] = Counter()
         self.finals: set[str] = set()  # components whose newest tally is final
 
-    def add(self, msg: protocol.Rejected) -> None:
-        """Take one tally of ``msg.component``."""
+    def add(self, msg: protocol.Rejected, seq: int | None = None) -> None:
+        """Take one tally of ``msg.component`` (``seq``: its envelope's, when sealed)."""
         name, old = msg.component, self.newest.get(msg.component)
-        if old is not None and (old.final or old.duplicates > msg.duplicates
+        prev = self.seqs.get(name)
+        if seq is not None:
+            self.seqs[name] = seq
+        jumped = seq is not None and prev is not None and not 0 < seq - prev < self.SEQ_SPAN
+        if old is not None and (old.final or jumped or old.duplicates > msg.duplicates
                                 or any(msg.counts.get(r, 0) < n for r, n in old.counts.items())):
             self.banked.setdefault(name, Counter()).update(old.counts)
             self.banked_dups[name] += old.duplicates

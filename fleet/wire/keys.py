@@ -5,6 +5,8 @@ Relative keys double as the MCAP channel topics: a recording has one channel per
 """
 from __future__ import annotations
 
+import re
+
 # --- robots ---------------------------------------------------------------------------------
 PACKET = "robot/*/packet"        # robot -> relay: the step-5 broadcast (robot_agent.packet codec)
 WITHHELD = "robot/*/withheld"    # robot -> relay: no packet this tick (its motion did not happen)
@@ -29,6 +31,7 @@ NETEM_SET = "netem/set"          # CLI -> relay: change loss settings
 NETEM_STATE = "netem/state"      # relay -> all: loss settings in force (on every change)
 RELAY_REJECTED = "relay/rejected"  # relay -> world: its authentication tally (protocol.Rejected)
 RECORDER_REJECTED = "recorder/rejected"  # the recorder's own tally, written into its file only
+RECORDER_FLUSHED = "recorder/flushed"    # recorder -> world: the last tick on disk (protocol.Flushed)
 
 # --- the run --------------------------------------------------------------------------------
 CONTROL = "fleet/control"        # supervisor -> all: stop
@@ -36,6 +39,9 @@ SUMMARY = "fleet/summary"        # supervisor/sim -> recorder: the run's summary
 TICK_PERIOD_SET = "fleet/tick_s"  # live view/supervisor/CLI -> world: set the realtime tick period
 ALIVE = "alive/*"                # liveliness tokens: alive/<component>
 RECORDER = "recorder"            # the recorder's component name: liveliness token alive/recorder
+
+
+ROBOT_ID_RE = re.compile(r"0|[1-9][0-9]{0,8}")  # see canonical_id
 
 
 def robot_key(pattern: str, robot: int) -> str:
@@ -100,10 +106,17 @@ def robot_puts() -> tuple[str, ...]:
     return tuple(k for k in owned_by("robot") if k not in NOT_BY_ROBOTS)
 
 
+def canonical_id(text: str) -> int | None:
+    """``"3"`` -> 3; None unless ``text`` is a robot id as this fleet writes it: ASCII digits, no
+    leading zero, at most 9 digits (``str.isdigit`` alone accepts ``"²"`` and 5000-digit strings,
+    on which ``int()`` raises: an attacker-chosen key must never reach such a call)."""
+    return int(text) if ROBOT_ID_RE.fullmatch(text) else None
+
+
 def robot_id_of(component: str) -> int | None:
     """``robot-3`` -> 3; None for a component that is not a robot."""
     name, _, num = component.partition("-")
-    return int(num) if name == "robot" and num.isdigit() else None
+    return canonical_id(num) if name == "robot" else None
 
 
 def puts_of(component: str) -> tuple[str, ...]:

@@ -13,11 +13,14 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable
 from dataclasses import MISSING, dataclass, fields
-from typing import Any, TypedDict, Union, get_type_hints
+from typing import Any, NamedTuple, TypedDict, Union, get_type_hints
 
 import msgpack
 import msgspec
+
+from robot_agent.packet import decode_packet
 
 SCHEMA_VERSION = 1
 
@@ -223,12 +226,21 @@ class Rejected:
     final: bool = False  # the last tally of this process, put as it stops (the supervisor waits for it)
 
 
+@dataclass(frozen=True)
+class Flushed:
+    """Recorder -> world: every message of ticks up to ``tick`` is written and flushed to the OS
+    (``--fsync``: the disk).  Sent when ``Tick(tick + 1)`` closes that tick's chunk; the world
+    holds tick k while a live recorder's newest ``tick`` is < k - ``--record-lag``."""
+
+    tick: int
+
+
 # --- the codec ------------------------------------------------------------------------------
 
 MESSAGES: dict[str, type] = {c.__name__: c for c in
                              (Tick, Poses, Event, Status, Decision, Command, Withheld, Digest, Inbox,
                               Delivery, NetemSet, NetemState, Control, Summary, Rejected,
-                              Rejoin, Missed, TickPeriod)}
+                              Rejoin, Missed, TickPeriod, Flushed)}
 
 
 _FIELDS: dict[type, tuple[str, ...]] = {}
@@ -448,3 +460,97 @@ def _check_tick_period(m: TickPeriod) -> None:
 _CHECKS: dict[type, Any] = {Poses: _check_poses, Tick: _check_tick, Status: _check_status,
                             NetemSet: _check_netem_set, NetemState: _check_netem_state,
                             TickPeriod: _check_tick_period}
+
+
+# --- one decode per payload, for the cores of one process -----------------------------------
+
+SHAREABLE: frozenset[type] = frozenset({Tick, Poses, Event, Status, Decision, Command, Withheld, Digest,
+                                        Inbox, Delivery, Control, Rejoin, Missed, TickPeriod, Flushed})
+"""The messages whose every field is immutable (numbers, strings, tuples): one decoded object may
+serve several readers.  ``Summary``, ``NetemSet``, ``NetemState`` and ``Rejected`` hold dicts."""
+
+
+class Decoding(NamedTuple):
+    """How a node core turns bytes into messages: ``message`` as :func:`decode` and ``packet`` as
+    :func:`robot_agent.packet.decode_packet`, with the same results and the same errors."""
+
+    message: Callable[[bytes], Any]
+    packet: Callable[[bytes], Any]
+
+
+PLAIN = Decoding(decode, decode_packet)  # one core per process (every Zenoh driver): decode each time
+
+
+class _Generations:
+    """Two generations of at most ``cap`` entries: when the newer fills, the older is dropped."""
+
+    __slots__ = ("cap", "new", "old")
+
+    def __init__(self, cap: int) -> None:
+        self.cap, self.new, self.old = cap, {}, {}
+
+    def get(self, data: bytes) -> Any:
+        got = self.new.get(data)
+        if got is None:
+            got = self.old.get(data)
+            if got is not None:
+                self.put(data, got)  # still read: it moves up
+        return got
+
+    def put(self, data: bytes, value: Any) -> None:
+        if len(self.new) >= self.cap:
+            self.old, self.new = self.new, {}
+        self.new[data] = value
+
+
+class DecodeMemo:
+    """Decoded payloads by their exact bytes, shared by the cores of one process.
+
+    Why: in the in-memory fleet every robot core reads each ``Poses``, each ``Tick`` and every
+    other robot's packet, so N cores decoded each payload N times (most of the in-memory run's
+    cost over :class:`fleet.runtime.sim.FleetSim`).  A decoded message or packet is a frozen
+    dataclass of immutable values, so one object serves every reader, and what each core computes
+    is unchanged.  Only successes are kept: a malformed payload is decoded, and rejected with its
+    own error, every time.  Only :data:`SHAREABLE` messages and payloads of at most
+    ``max_payload`` bytes are kept, in two generations of at most ``max_entries`` each.
+    """
+
+    def __init__(self, max_entries: int = 2048, max_payload: int = 64 << 10) -> None:
+        if max_entries < 1:
+            raise ValueError(f"max_entries must be positive, got {max_entries}")
+        self.max_payload = max_payload
+        self._messages, self._packets = _Generations(max_entries), _Generations(max_entries)
+        self.hits = self.misses = 0
+
+    def decoding(self) -> Decoding:
+        """This memo as a core's :class:`Decoding`."""
+        return Decoding(self.message, self.packet)
+
+    def message(self, data: bytes) -> Any:
+        """:func:`decode`, once per distinct payload."""
+        got = self._messages.new.get(data) if type(data) is bytes else None  # the hot path: a hit
+        if got is None:
+            return self._get(self._messages, data, decode)
+        self.hits += 1
+        return got
+
+    def packet(self, data: bytes) -> Any:
+        """:func:`robot_agent.packet.decode_packet`, once per distinct payload."""
+        got = self._packets.new.get(data) if type(data) is bytes else None
+        if got is None:
+            return self._get(self._packets, data, decode_packet)
+        self.hits += 1
+        return got
+
+    def _get(self, memo: _Generations, data: bytes, fn: Callable[[bytes], Any]) -> Any:
+        if type(data) is not bytes or len(data) > self.max_payload:
+            return fn(data)
+        got = memo.get(data)
+        if got is not None:
+            self.hits += 1
+            return got
+        self.misses += 1
+        got = fn(data)  # raises on a malformed payload: nothing is kept
+        if fn is not decode or type(got) in SHAREABLE:
+            memo.put(data, got)
+        return got

@@ -25,6 +25,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+import msgspec
+
 from fleet.safety.ledger import Ledger
 from fleet.wire import keys, protocol
 from recordings import foxglove as fx
@@ -39,6 +41,10 @@ LOG = "foxglove.Log"
 TOPICS = {fx.TOPIC_MAP: fx.SCENE_UPDATE, TOPIC_SCENE: fx.SCENE_UPDATE, fx.TOPIC_TF: fx.FRAME_TRANSFORMS,
           TOPIC_LOG: LOG, TOPIC_STATS: frames.STATS_SCHEMA}
 WINDOW = 256        # ticks ahead of the next tick to draw that a message may name
+# The per-tick frames are the bulk of the view's JSON: msgspec encodes them about 9x faster than
+# the json module (measured on warehouse-large's frames).  Its floats may read 1e-6 for 1e-06, the
+# same JSON number; the map and transforms keep ``fx.dump``, byte for byte the recorded channels'.
+_dump = msgspec.json.Encoder().encode
 PACKET_MEMORY = 64  # ticks a packet is kept for its late copies
 
 
@@ -153,13 +159,13 @@ class LiveScene:
         elif isinstance(msg, protocol.Event):
             p.events.setdefault(msg.tick, []).append(msg)
             who = " ".join(f"MR{r}" for r in msg.robots)
-            return [self._log(ns, "error", f"tick {msg.tick}: {msg.kind} {who} {msg.detail}".strip())]
+            return self._log(ns, "error", f"tick {msg.tick}: {msg.kind} {who} {msg.detail}".strip())
         elif isinstance(msg, protocol.NetemState) and isinstance(msg.settings, dict):
             self.netem = msg.settings
-            return [self._log(ns, "info", f"loss settings from tick {msg.tick}: {fx.dump(msg.settings).decode()}")]
+            return self._log(ns, "info", f"loss settings from tick {msg.tick}: {fx.dump(msg.settings).decode()}")
         elif isinstance(msg, protocol.TickPeriod):
             self.tick_s = msg.tick_s
-            return [self._log(ns, "info", f"tick period {msg.tick_s:g} s from tick {msg.tick}")]
+            return self._log(ns, "info", f"tick period {msg.tick_s:g} s from tick {msg.tick}")
         elif isinstance(msg, protocol.Summary):
             return self.finish(ns)
         return []
@@ -167,8 +173,11 @@ class LiveScene:
     def _wanted(self, topic: str) -> bool:
         return self.watched is None or topic in self.watched
 
-    def _log(self, ns: int, level: str, text: str) -> Frame:
-        return Frame(TOPIC_LOG, fx.dump(frames.log_line(ns, level, text)), ns)
+    def _log(self, ns: int, level: str, text: str) -> list[Frame]:
+        """A log frame, built only when a client reads the log topic (or nothing filters)."""
+        if not self._wanted(TOPIC_LOG):
+            return []
+        return [Frame(TOPIC_LOG, fx.dump(frames.log_line(ns, level, text)), ns)]
 
     # -- knowledge (reach) ---------------------------------------------------------------------
     def _on_packet(self, payload: bytes) -> None:
@@ -234,8 +243,8 @@ class LiveScene:
         self.overrides += sum(1 for d in view.decisions.values() if d.overridden)
         st = frames.stats(view, len(self.roster), sum(self.arrived.values()), self.dropped_total,
                           self.overrides, self.netem_drop())
-        out = [Frame(TOPIC_SCENE, fx.dump(frames.tick_scene(self.deriver, view, st, ns)), ns)] if drawn else []
-        return out + ([Frame(TOPIC_STATS, fx.dump(st), ns)] if self._wanted(TOPIC_STATS) else [])
+        out = [Frame(TOPIC_SCENE, _dump(frames.tick_scene(self.deriver, view, st, ns)), ns)] if drawn else []
+        return out + ([Frame(TOPIC_STATS, _dump(st), ns)] if self._wanted(TOPIC_STATS) else [])
 
 
 def schema_of(topic: str) -> dict[str, Any]:

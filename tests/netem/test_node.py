@@ -237,3 +237,16 @@ def test_realtime_the_late_deadline_follows_the_worlds_tick_period(period_first:
     (d1,) = of(node.handle(_tick(2), 11.2), protocol.Delivery)
     assert d1.tick == 1 and [(r[2], r[3], r[4]) for r in d1.links if r[0] == 1] == [(0, "late", 1)] * 2
     assert "late-packet deadline 0.2 s" in " ".join(line.text for line in node.take_log())
+
+
+def test_a_packet_far_ahead_of_the_relays_tick_is_counted_and_moves_nothing() -> None:
+    """A robot sends for the tick it acts in; packets for ticks far ahead are forged (or a bug)
+    and would otherwise fill per-tick tables and push the sender's expected tick away."""
+    node = RelayNode(ROSTER, LossNetwork(0), False)
+    for k in range(50, 250):
+        assert node.handle(sent(1, k), 0.0) == []
+    assert node.bad.counts["tick out of window"] == 200 and node.expect[1] == 0
+    node.handle(sent(1, 0), 0.0)
+    node.handle(sent(2, 0), 0.0)
+    out = node.handle(sent(3, 0), 0.0)
+    assert [d.tick for d in of(out, protocol.Delivery)] == [0]  # tick 0 still closes as usual

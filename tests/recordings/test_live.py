@@ -152,6 +152,34 @@ def test_a_forged_tick_far_ahead_is_counted_not_drawn() -> None:
     assert core.rejected == 1 and core.next_tick == 0
 
 
+
+def test_a_recording_holds_the_live_scene_of_every_tick(n4_reach) -> None:
+    """fleet sim --record writes foxglove/scene: byte for byte the scenes fleet replay --foxglove
+    derives (the first robot's view), one per tick in order, so the layout shows the same view."""
+    rec = load(n4_reach)
+    recorded = [m for m in rec.contents.messages if m.topic == TOPIC_SCENE]
+    derived = [f for f in recording_frames(rec) if f.topic == TOPIC_SCENE]
+    assert [(m.log_time, m.data) for m in recorded] == [(f.log_time, f.data) for f in derived]
+    assert [_tick(json.loads(m.data)) for m in recorded] == list(range(len(recorded)))
+    assert len(recorded) >= len(rec.ticks)
+
+
+def test_a_recording_of_a_run_without_a_summary_still_draws_its_last_ticks(tmp_path) -> None:
+    """The writer draws the ticks still pending when it closes (a recorder stopped mid-run)."""
+    from fleet.cli.main import main
+    from recordings.writer import McapRecorder
+    src = tmp_path / "src.mcap"
+    assert main(["sim", "--scenario", "paper-n3", "--record", str(src)]) == 0
+    rec = load(src)
+    raw = [m for m in rec.contents.messages if not m.topic.startswith("foxglove/") and m.topic != keys.SUMMARY]
+    out = tmp_path / "cut.mcap"
+    w = McapRecorder(out, rec.meta)
+    for m in raw:
+        w.write(m.topic, m.data, m.log_time)
+    w.close()
+    scenes = [json.loads(m.data) for m in load(out).contents.messages if m.topic == TOPIC_SCENE]
+    assert [_tick(s) for s in scenes] == list(range(max(rec.poses) + 1))
+
 # --- schemas: every live frame is valid for the SDK -------------------------------------------
 
 def test_every_live_frame_validates_against_the_sdk(n4_reach) -> None:
@@ -342,10 +370,13 @@ def test_a_live_run_streams_every_tick_and_takes_a_drop_parameter(tmp_path) -> N
     summary = json.loads(out.strip().splitlines()[-1])
     scenes = client.of(TOPIC_SCENE)
     ticks = [_tick(s) for s in scenes]
-    assert ticks == list(range(len(ticks))) and all(_robots(s) == {1, 2, 3, 4} for s in scenes)
+    assert ticks == list(range(len(ticks)))
+    assert [(_tick(s), _robots(s)) for s in scenes if _robots(s) != {1, 2, 3, 4}] == []
     rec = load(tmp_path / "run.mcap")
     (change,) = [n for n in rec.netem if n.settings["default"]["drop"] == 1.0]
     assert 3 <= change.tick <= summary["ticks"]
+    recorded = [json.loads(m.data) for m in rec.contents.messages if m.topic == TOPIC_SCENE]  # the recorder's
+    assert [_tick(s) for s in recorded] == list(range(len(recorded))) and len(recorded) >= summary["ticks"]
     for k, rows in rec.deliveries.items():
         sent = [r for r in rows if r[3] not in ("withheld", "halted")]
         assert all(r[2] == 0 for r in sent) if k >= change.tick else all(r[2] > 0 for r in sent), (k, change.tick)

@@ -132,13 +132,13 @@ def test_replay_publish_window_and_topic_filter(router, client, n4_beta, fleet):
         r = fleet("replay", n4_beta, "--publish", "--connect", router, "--prefix", prefix, "--rate", "0",
                   "--from", "3", "--to", "5", "--topics", "world/*,robot/*/decision")
         assert r.rc == 0
-        want = 3 * (2 + 4)  # ticks 3..5: tick + poses + four decisions
+        want = 3 * (3 + 4)  # ticks 3..5: tick + poses + status + four decisions
         deadline = time.monotonic() + 30
         while len(got) < want and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.2)
     finally:
         sub.undeclare()
-    assert sorted(set(got)) == sorted({f"{prefix}/world/tick", f"{prefix}/world/poses"}
+    assert sorted(set(got)) == sorted({f"{prefix}/world/tick", f"{prefix}/world/poses", f"{prefix}/world/status"}
                                       | {f"{prefix}/robot/{i}/decision" for i in range(1, 5)})
     assert len(got) == want

@@ -224,3 +224,15 @@ def test_the_relay_closes_a_tick_without_halted_and_excused_robots(halted, excus
             assert (copies, reason) == (0, "lost")
         else:
             assert (copies, reason) == (1, "")
+
+
+def test_messages_far_from_the_worlds_tick_are_counted_and_never_kept(world_node) -> None:
+    """A robot acts on Tick(k): a command, decision or digest for a far tick is forged or stale.
+    Kept, a flood of them would grow the world's per-tick tables without bound."""
+    h = world_node("paper-n3")
+    h.go_live()
+    for t in range(100, 400):
+        h.send(Received(Source.COMMAND, protocol.encode(protocol.Command(t, 1, int(Input.FWD))), "robot/1/cmd"))
+        h.send(Received(Source.DIGEST, protocol.encode(protocol.Digest(t, 1, 5)), "robot/1/digest"))
+    assert not [t for t in (*h.node.cmds, *h.node.digests) if t >= 100]
+    assert h.node.bad.counts["tick out of window"] == 600

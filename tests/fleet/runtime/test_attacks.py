@@ -11,13 +11,17 @@ replayed or wrong-sender message was counted by exactly the receivers subscribed
 from __future__ import annotations
 
 import json
+import stat
 import subprocess
+import sys
 import threading
 from collections import Counter
 
 import zenoh
 from tap import alive_pids, fleet_argv, new_prefix
 
+from fleet.cli.main import main
+from fleet.mission.spec import load_spec
 from fleet.wire import auth, keys, protocol
 from fleet.wire.zconfig import free_port, make_config
 from recordings.reader import scan
@@ -66,7 +70,10 @@ class Attacker:
             return self.cond.wait_for(seen, GUARD_S)
 
     def first(self, rel: str) -> bytes:
+        """The first message heard on ``rel`` (waiting for one: the session hears its own puts
+        too, so take a real one before putting on ``rel``)."""
         with self.cond:
+            assert self.cond.wait_for(lambda: any(r == rel for r, _ in self.heard), GUARD_S), rel
             return next(d for r, d in self.heard if r == rel)
 
     def run_id(self) -> bytes:
@@ -74,7 +81,8 @@ class Attacker:
         return auth._parse(self.first(keys.TICK)[:-auth.TAG_BYTES[auth.HMAC]])[1]
 
     def put(self, rel: str, payload: bytes) -> None:
-        self.session.put(keys.full(self.prefix, rel), payload)
+        """Blocking, never dropped on a full queue: every attack must arrive to be counted."""
+        self.session.put(keys.full(self.prefix, rel), payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def close(self) -> None:
         self.sub.undeclare()
@@ -89,6 +97,7 @@ def forger(run_id: bytes, name: str) -> auth.Sealer:
 def attack(a: Attacker) -> None:
     """Every attack of the first run (see the module docstring); the counts are in EXPECTED."""
     run_id = a.run_id()
+    real_2 = a.first("robot/2/packet")  # robot 2's own, before the attacker puts on its key
     fake = {i: forger(run_id, f"robot-{i}") for i in (1, 2, 3)}
     for robot in (2, 3):  # (a) packets sent ahead for ticks 0..299: bare, then sealed without a key
         key = keys.robot_key(keys.PACKET, robot)
@@ -96,7 +105,6 @@ def attack(a: Attacker) -> None:
             p = encode_packet(Packet(robot, k, k, (1, 1), 0, (1, 2)))
             a.put(key, p)
             a.put(key, fake[robot].seal(key, p, k))
-    real_2 = a.first("robot/2/packet")
     bare_2 = encode_packet(Packet(2, 1, 1, (1, 1), 0, (1, 1)))
     a.put("robot/1/packet", bare_2)                                  # (c) sender 2 on robot 1's key
     a.put("robot/1/packet", fake[2].seal("robot/1/packet", bare_2, 1))
@@ -253,3 +261,49 @@ def test_rejections_counted_late_in_the_run_reach_the_summary(tmp_path) -> None:
         before = world_view["auth"]["rejected"].get(n, {}).get("malformed", 0)
         assert got[n]["malformed"] >= before > 0, (n, got[n], before)  # never fewer than the world saw
     assert s["auth"]["rejected_total"]["malformed"] == sum(v.get("malformed", 0) for v in got.values())
+
+
+def test_a_fleet_started_by_hand_from_fleet_spec_is_authenticated(tmp_path) -> None:
+    """The multi-machine path on loopback: ``fleet spec`` writes one 0600 spec per component with
+    its own keys; a router and each component started alone from its spec form a fleet that
+    seals and checks everything: a forged command and a forged stop are counted, not obeyed."""
+    prefix, ep = new_prefix("byhand"), f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "run.json"
+    assert main(["spec", "--scenario", "paper-n4", "--connect", ep, "--prefix", prefix, "--out", str(out)]) == 0
+    names = [f"robot-{i}" for i in range(1, 5)] + ["world", "relay", "cli", "recorder", "foxglove"]
+    specs = {n: out.with_name(f"run.{n}.json") for n in names}
+    rings = {n: load_spec(str(p)).keyring for n, p in specs.items()}
+    assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in [out, *specs.values()])
+    assert {n: r.me for n, r in rings.items()} == {n: n for n in names} and load_spec(str(out)).keyring == auth.NO_AUTH
+    assert len({r.run_id for r in rings.values()}) == 1 and all(r.scheme == auth.HMAC for r in rings.values())
+    assert "robot-2" not in rings["cli"].verify  # hmac: only the secrets a component checks
+    router = subprocess.Popen(fleet_argv("router", "--listen", ep), stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+    procs = [router]
+    try:
+        assert "listening on" in router.stdout.readline()
+        world = subprocess.Popen([sys.executable, "-m", "world_sim", "--spec", str(specs["world"]), "--world",
+                                  "kinematic", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        procs += [world, subprocess.Popen([sys.executable, "-m", "netem", "--spec", str(specs["relay"])],
+                                          stderr=subprocess.DEVNULL)]
+        procs += [subprocess.Popen([sys.executable, "-m", "robot_agent", "--spec", str(specs[f"robot-{i}"]),
+                                    "--id", str(i)], stderr=subprocess.DEVNULL) for i in range(1, 5)]
+        a = Attacker(ep, prefix)
+        try:
+            assert a.wait_tick(1), "the fleet did not start"
+            a.put("robot/1/cmd", protocol.encode(protocol.Command(5, 1, int(Input.FWD))))
+            a.put(keys.CONTROL, protocol.encode(protocol.Control("stop")))
+            o, err = world.communicate(timeout=GUARD_S)
+        finally:
+            a.close()
+        assert world.returncode == 0, err
+        s = json.loads(o.strip().splitlines()[-1])
+        for q in procs[2:]:  # the world's Control(stop) ends the relay and the robots
+            assert q.wait(timeout=GUARD_S) == 0
+    finally:
+        for q in procs:
+            if q.poll() is None:
+                q.kill()
+                q.wait()
+    assert s["all_arrived"] and s["end"] == "arrived" and s["collisions"] == 0 and s["violations"] == []
+    assert s["auth"]["scheme"] == auth.HMAC and s["auth"]["rejected"]["world"] == {"malformed": 2}

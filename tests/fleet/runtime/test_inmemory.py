@@ -6,6 +6,8 @@ random small ones.  The clock is fake: nothing here waits on the wall clock.
 """
 from __future__ import annotations
 
+import re
+
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -18,6 +20,10 @@ from fleet.runtime.inmemory import InMemoryFleet, key_matches
 from fleet.runtime.sim import FleetSim
 from fleet.wire import keys, protocol
 from netem.loss import LinkSpec, LossNetwork
+from tests.fleet.runtime.test_sim import (  # the reference model's fault strategies
+    faults,
+    link_specs,
+)
 
 SHIELDS = ["alpha", "beta"]
 RULES = ["reach", "strict"]
@@ -176,3 +182,123 @@ def test_a_robot_that_goes_silent_stalls_the_run_on_the_fake_clock() -> None:
 ])
 def test_key_expressions_match_as_zenoh_does(pattern: str, key: str, ok: bool) -> None:
     assert key_matches(pattern, key) is ok
+
+
+# --- fleet sim is this driver: faults, late packets, authentication, the decode memo -------
+
+@pytest.mark.parametrize("completeness", RULES)
+@pytest.mark.parametrize("shield", SHIELDS)
+@settings(max_examples=15, deadline=None)
+@given(data=st.data(), seed=st.integers(0, 10**6))
+def test_halts_rejoins_and_late_packets_agree_with_the_reference_model(completeness: str, shield: str,
+                                                                       data, seed: int) -> None:
+    """--halt/--rejoin carried out by the cores (a controller leaves the bus, a new one rejoins)
+    give FleetSim's run: the same paths, halts, counts and verdict."""
+    sc = data.draw(fleets())
+    spec = data.draw(link_specs())
+    halts, rejoins = data.draw(faults(sc))
+    s = InMemoryFleet(sc, shield, completeness, seed, LossNetwork(seed, spec, deadline_s=1.0), max_ticks=120,
+                      halts=halts, rejoins=rejoins).run()
+    sim = FleetSim(sc, shield, LossNetwork(seed, spec, deadline_s=1.0), seed, completeness=completeness,
+                   halts=halts, rejoins=rejoins)
+    sim.run(120)
+    assert_agree(s, sim)
+    assert s["halted"] == sim.result.summary()["halted"]
+    assert [h[:2] for h in s["halts"]] == sorted(([f.robot, f.tick] for f in halts if f.tick < s["ticks"]),
+                                                 key=lambda h: (h[1], h[0]))
+
+
+def test_fleet_sim_prints_the_reference_models_summary() -> None:
+    """``simulate`` (what ``fleet sim`` runs) gives exactly the fields and values FleetSim gives."""
+    from fleet.mission.results import Fault
+    from fleet.runtime.sim import SIM_FIELDS, simulate
+    sc = load_scenario("paper-n4")
+
+    def net() -> LossNetwork:
+        return LossNetwork(3, LinkSpec(drop=0.2, delay_s=0.8, jitter_s=0.4), deadline_s=1.0)
+
+    for rule in RULES:
+        halts, rejoins = (Fault(4, 6),), (Fault(4, 20),)
+        s = simulate(sc, "beta", net(), 3, 300, completeness=rule, halts=halts, rejoins=rejoins)
+        ref = FleetSim(sc, "beta", net(), 3, completeness=rule, halts=halts, rejoins=rejoins).run(300).summary()
+        assert tuple(s) == SIM_FIELDS and s == ref
+
+
+def test_a_robot_halted_for_good_does_not_end_the_run_early() -> None:
+    """fleet sim's rule: a halted robot neither ends nor holds the run; it ticks to --max-ticks."""
+    from fleet.mission.results import Fault
+    s = InMemoryFleet(load_scenario("paper-n4"), "beta", "reach", 0, network(0, 0.2), max_ticks=150,
+                      halts=(Fault(4, 5),)).run()
+    assert s["ticks"] == 150 and s["end"] == "max-ticks" and s["halted"] == {"4": 5}
+    assert s["arrived"] == [True, True, True, False] and s["collisions"] == 0
+
+
+@pytest.mark.parametrize("scheme", ["hmac", "ed25519"])
+def test_authentication_changes_nothing_but_the_envelopes(scheme: str, tmp_path) -> None:
+    """--auth: every core seals and checks; the run, and every recorded message but the sealed
+    inbox contents, the tallies and the summary, are those of the run without it."""
+    from recordings.reader import scan
+    from recordings.writer import McapRecorder, run_metadata
+    sc = load_scenario("paper-n4")
+    got = {}
+    for a in ("none", scheme):
+        net = LossNetwork(1, LinkSpec(drop=0.3, duplicate=0.2, delay_s=0.8, jitter_s=0.4), deadline_s=1.0)
+        w = McapRecorder(tmp_path / f"{a}.mcap", run_metadata(sc, "beta", 1, net, "fleet sim"), sc.source)
+        s = InMemoryFleet(sc, "beta", "reach", 1, net, recorder=w, auth_scheme=a).run()
+        msgs = [(m.topic, m.data) for m in scan(tmp_path / f"{a}.mcap").messages]
+        got[a] = (s, [m for m in msgs if not m[0].endswith(("rejected", "delivered", "summary"))
+                      and not m[0].startswith("foxglove/")])  # derived, stamped with log times
+    (plain, plain_msgs), (sealed, sealed_msgs) = got["none"], got[scheme]
+    for k in AGREE:
+        assert sealed[k] == plain[k], k
+    assert sealed_msgs == plain_msgs
+    assert sealed["auth"]["scheme"] == scheme and sealed["auth"]["rejected_total"] == {}
+    assert sealed["auth"]["duplicates"] > 0  # the relay's duplicates pass, counted apart
+
+
+def test_every_payload_is_decoded_once() -> None:
+    """The shared memo: each robot packet is decoded once, not by the relay, the world and every
+    receiver; every other read of it is a hit."""
+    sc = load_scenario("warehouse-large")
+    fleet = InMemoryFleet(sc, "beta", "reach", 0, network(0, 0.0))
+    memo, decoded = fleet.memo, []
+    real = memo._get  # the slow path: a payload the memo does not hold yet
+
+    def counting(gens, data, fn):
+        decoded.append(fn.__name__)
+        return real(gens, data, fn)
+    memo._get = counting
+    s = fleet.run()
+    n = len(sc.robots)
+    packets = decoded.count("decode_packet")
+    assert s["all_arrived"] and s["packets_withheld"] == 0
+    assert packets == s["packets_sent"] // (n - 1)  # one decode per packet sent
+    assert memo.hits >= packets * n  # the relay's or the world's read, and each receiver's
+
+
+@given(st.one_of(st.binary(max_size=64), st.builds(lambda t, h: protocol.encode(protocol.Tick(t, 0.0, h)),
+                                                    st.integers(-5, 10**6),
+                                                    st.lists(st.tuples(st.integers(0, 9), st.integers(0, 99)),
+                                                             max_size=3).map(tuple))))
+@settings(max_examples=200, deadline=None)
+def test_the_memo_decodes_as_the_codec_does(data: bytes) -> None:
+    """Same message or the same error, on the first read and on every later one."""
+    memo = protocol.DecodeMemo(max_entries=2)
+    for _ in range(3):
+        try:
+            want = protocol.decode(data)
+        except protocol.MessageError as exc:
+            with pytest.raises(protocol.MessageError, match=re.escape(str(exc))):
+                memo.message(data)
+        else:
+            assert memo.message(data) == want
+
+
+def test_the_memo_is_bounded_and_keeps_only_shareable_messages() -> None:
+    memo = protocol.DecodeMemo(max_entries=4)
+    for t in range(100):
+        b = protocol.encode(protocol.Tick(t))
+        assert memo.message(b) is memo.message(b)  # the second read is the first one's object
+    assert len(memo._messages.new) + len(memo._messages.old) <= 8
+    summary = protocol.encode(protocol.Summary({"ticks": 3}))
+    assert memo.message(summary) is not memo.message(summary)  # holds a dict: never shared

@@ -10,33 +10,45 @@ A :class:`tap.Tap` on the run's prefix triggers every fault on what it observes 
 - SIGKILL of the recorder with restarts: the recording goes on in ``run.1.mcap``, ``fleet
   info``/``fleet verify`` read the segments as one, the first segment keeps every tick before the
   one in progress, and verify reports the ticks lost as a gap, not as a violation;
-- SIGKILL of the world: the summary is still printed, naming the world, and the robots hold.
+- SIGKILL of the world: the summary is still printed, naming the world, and the robots hold;
+- back-pressure (``--record-lag L``): a recorder frozen and then killed loses at most L + 1 ticks;
+- SIGKILL of the relay between its ``Inbox`` messages and its ``Delivery`` (frozen once its
+  delivery of tick u-1 is out, a robot handed a partial inbox of tick u as the relay would, then
+  killed): the world counts tick u's knowledge unknown, 0 violations;
+- SIGKILL of the router on the locked-down bus (mutual TLS, the tap as ``cli``): restarted with
+  the same credentials and ACL, every robot arrives.
 No process outlives a test.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import subprocess
 
 import pytest
+import time
+
 from tap import Tap, alive_pids, children_of, fleet_argv, new_prefix, processes_mentioning
 
+from fleet.runtime.pki import CertPlan, component_names, make_certs
 from fleet.wire import keys, protocol
 from fleet.wire.zconfig import free_port
 from recordings.model import load
+from robot_agent.packet import Packet, encode_packet
 
 GUARD_S = 120.0
 H = 3
 MAX_TICKS = "5000"  # lock-step ticks run on while a robot boots: the budget is not the test
+LAG = 2  # fleet run's default --record-lag
 
 
-def start(tmp, prefix: str, endpoint: str, *args: str) -> subprocess.Popen:
+def start(tmp, prefix: str, endpoint: str, *args: str, bus: tuple[str, ...] = ("--open-bus",)) -> subprocess.Popen:
     env = dict(os.environ, TMPDIR=str(tmp))
     return subprocess.Popen(fleet_argv("run", "--scenario", "paper-n3", "--world", "kinematic",
                                        "--completeness", "reach", "--listen", endpoint, "--prefix", prefix,
-                                       "--open-bus", "--json", "--halt-after", str(H),
+                                       *bus, "--json", "--halt-after", str(H),
                                        "--max-ticks", MAX_TICKS, *args),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
@@ -57,13 +69,20 @@ def child(p: subprocess.Popen, needle: str) -> int:
 
 
 class Run:
-    """One fleet run with a tap; on exit nothing of it is left running."""
+    """One fleet run with a tap; on exit nothing of it is left running.  ``tls``: the bus locked
+    down with the certificates of ``fleet certs`` (the tap joins as ``cli``, its token
+    ``alive/cli``); else an open bus, the tap's token ``alive/tap``."""
 
-    def __init__(self, tmp, *args: str) -> None:
-        self.prefix, self.ep = new_prefix("restart"), f"tcp/127.0.0.1:{free_port()}"
-        self.p = start(tmp, self.prefix, self.ep, "--wait-for", "tap", *args)
-        self.tap = Tap(self.ep, self.prefix)  # tick 0 waits for its token: it sees every tick
-        self.token = self.tap.session.liveliness().declare_token(keys.full(self.prefix, keys.alive("tap")))
+    def __init__(self, tmp, *args: str, tls: bool = False) -> None:
+        self.prefix = new_prefix("restart")
+        self.ep = f"{'tls' if tls else 'tcp'}/127.0.0.1:{free_port()}"
+        me, bus, cred = "tap", ("--open-bus",), None
+        if tls:
+            make_certs(tmp / "certs", CertPlan(("router",), component_names(3)))
+            me, bus, cred = "cli", ("--tls-dir", str(tmp / "certs")), str(tmp / "certs" / "cli.json")
+        self.p = start(tmp, self.prefix, self.ep, "--wait-for", me, *args, bus=bus)
+        self.tap = Tap(self.ep, self.prefix, credentials=cred)  # tick 0 waits for its token: it sees every tick
+        self.token = self.tap.session.liveliness().declare_token(keys.full(self.prefix, keys.alive(me)))
         self.pids: list[int] = []
 
     def at_tick(self, k: int) -> None:
@@ -159,6 +178,7 @@ def test_a_restarted_recorder_continues_in_a_segment_read_as_one(tmp_path) -> No
     [gap] = v["gaps"]
     assert gap["why"] == "recorder restart" and 1 <= gap["first"] <= gap["last"] < s["ticks"] - 1, v
     assert set(range(gap["first"])) | set(range(gap["last"] + 1, s["ticks"])) <= set(load(out).ticks), v
+    assert gap["last"] - gap["first"] + 1 <= LAG + 1 and s["recorder"]["lag"] == LAG, (gap, s["recorder"])
 
 
 def test_a_killed_world_ends_the_run_with_a_summary_naming_it(tmp_path) -> None:
@@ -172,7 +192,7 @@ def test_a_killed_world_ends_the_run_with_a_summary_naming_it(tmp_path) -> None:
     assert s["restarts"] == {} and "culprit: world" in err
 
 
-@pytest.mark.parametrize("component, needle", [("relay", "-m netem"), ("router", "fleet.runtime.router")])
+@pytest.mark.parametrize("component, needle", [("relay", "lifeline netem "), ("router", "fleet.runtime.router")])
 def test_a_killed_relay_or_router_restarts_and_every_robot_arrives(component, needle, tmp_path) -> None:
     """SIGKILL mid-run with restarts: the supervisor brings it back (the router on the same
     endpoint with the same lock-down arguments), the components carry on, 0 violations."""
@@ -183,4 +203,125 @@ def test_a_killed_relay_or_router_restarts_and_every_robot_arrives(component, ne
     assert rc == 0 and s is not None, err
     assert s["all_arrived"] and s["collisions"] == 0 and s["end"] == "arrived", s
     assert s["restarts"] == {component: 1} and [f["action"] for f in s["faults"]] == ["restarted"], s
+    assert s["culprit"] is None and "Traceback" not in err
+
+
+def flushed(t: Tap) -> int:
+    """The newest tick the recorder acknowledged on the bus (-1: none yet)."""
+    return max((m.tick for m in t.of(protocol.Flushed)), default=-1)
+
+
+def test_a_lagging_recorder_holds_the_fleet_and_a_kill_loses_at_most_lag_plus_one_ticks(tmp_path) -> None:
+    """The recorder frozen at tick 3: the world goes on only up to its last acknowledgement + L
+    (then it holds the next tick), and the kill that follows loses at most L + 1 ticks."""
+    out = tmp_path / "run.mcap"
+    with Run(tmp_path, "--restart", "on-failure", "--record", str(out), "--record-lag", str(LAG)) as run:
+        run.at_tick(3)
+        pid = child(run.p, "recordings record")
+        os.kill(pid, signal.SIGSTOP)
+        try:  # the fleet reaches the end of tick (acknowledged + L), the last one it may start
+            assert run.tap.wait_for(lambda t: any(d.tick >= flushed(t) + LAG for d in t.of(protocol.Delivery)),
+                                    GUARD_S)
+        finally:
+            os.kill(pid, signal.SIGKILL)
+        rc, s, err = finish(run.p)
+    assert rc == 0 and s["all_arrived"] and s["restarts"] == {"recorder": 1}, err
+    assert s["recorder"]["lag"] == LAG and not s["recorder"]["gave_up"], s["recorder"]
+    verify = subprocess.run(fleet_argv("verify", str(out), "--json"), capture_output=True, text=True,
+                            timeout=GUARD_S)
+    v = json.loads(verify.stdout)
+    assert verify.returncode == 0 and v["ok"], verify.stdout
+    [gap] = v["gaps"]
+    assert gap["why"] == "recorder restart" and gap["last"] - gap["first"] + 1 <= LAG + 1, gap
+    assert set(range(gap["first"])) | set(range(gap["last"] + 1, s["ticks"])) <= set(load(out).ticks), v
+
+
+def stopped(pid: int) -> bool:
+    """Whether ``pid`` is in the stopped state (``T`` in /proc/PID/stat)."""
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().rsplit(")", 1)[1].split()[0] == "T"
+
+
+def wait_stopped(pid: int, guard: float = 10.0) -> bool:
+    end = time.monotonic() + guard
+    while not stopped(pid) and time.monotonic() < end:
+        time.sleep(0.01)  # polling /proc for the signal to land (a failure guard, not a readiness wait)
+    return stopped(pid)
+
+
+def packets_of(t: Tap, tick: int) -> dict[int, Packet]:
+    return {p.sender: p for p in t.of(Packet) if p.tick == tick}
+
+
+class FreezingTap(Tap):
+    """A tap that SIGSTOPs one process from the Zenoh callback the moment a message it waits for
+    arrives (a main-thread reaction could come ticks too late: a lock-step tick takes ~5 ms)."""
+
+    victim: int | None = None
+    trigger: object = None  # (rel, message) -> bool
+
+    def _on(self, rel: str, data: bytes) -> None:
+        super()._on(rel, data)
+        trigger, victim = self.trigger, self.victim
+        if trigger is not None and victim is not None and trigger(rel, self.messages[-1][1]):
+            os.kill(victim, signal.SIGSTOP)
+            self.trigger = None
+
+
+def freeze_before_delivery(tap: FreezingTap, pid: int, u: int) -> bool:
+    """Freeze the relay (``pid``) as its Delivery(u-1) arrives; True when it provably had not
+    delivered tick u: stopped before Poses(u+1), which the robots need for their packets of u."""
+    tap.victim, tap.trigger = pid, lambda rel, m: isinstance(m, protocol.Delivery) and m.tick == u - 1
+    assert tap.wait_for(lambda t: t.trigger is None, GUARD_S), "no Delivery(u-1)"
+    assert wait_stopped(pid)
+    early = not [m for m in tap.of(protocol.Poses) if m.tick >= u + 1]
+    assert tap.wait_for(lambda t: len(packets_of(t, u)) == 3, GUARD_S), "no packets of tick u"
+    return early and not [m for m in tap.of(protocol.Delivery) if m.tick >= u]
+
+
+def test_a_relay_killed_between_its_inboxes_and_its_delivery_leaves_unknown_knowledge(tmp_path) -> None:
+    """The relay is frozen as its Delivery(u-1) arrives (tick u's packets cannot have reached it:
+    they need Tick(u), every command and Poses(u+1) first; if the freeze came later it is thawed
+    and tried again a few ticks on).  Robot 1 then gets a final Inbox(u) with the others' packets
+    of tick u, as a relay dying mid-delivery would hand it over (an open bus without
+    authentication lets the tap put it as the relay), and the relay is killed.  Its successor
+    closes tick u blind: the world counts tick u's fates unknown, and robot 1's knowledge, which
+    no Delivery records, is never taken for a violation."""
+    with Run(tmp_path, "--restart", "on-failure", "--auth", "none") as run:
+        tap = FreezingTap(run.ep, run.prefix)
+        try:
+            run.at_tick(1)
+            pid = child(run.p, "lifeline netem ")
+            for _attempt in range(8):  # a few ticks ahead of what the run's tap saw: this tap hears it
+                u = run.tap.last_tick() + 5
+                if freeze_before_delivery(tap, pid, u):
+                    break
+                os.kill(pid, signal.SIGCONT)
+            else:
+                raise AssertionError("the relay was never frozen before its delivery")
+            ps = packets_of(tap, u)
+            inbox = protocol.Inbox(u, 1, tuple(encode_packet(ps[j]) for j in (2, 3)), True)
+            tap.put(keys.robot_key(keys.DELIVERED, 1), protocol.encode(inbox))
+            assert tap.wait_for(lambda t: any(m.tick == u and m.receiver == 1 for m in t.of(protocol.Inbox)), GUARD_S)
+        finally:
+            tap.close()  # first: an unclosed Zenoh session keeps the test process alive
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        rc, s, err = finish(run.p)
+    assert rc == 0 and s is not None, err
+    assert s["all_arrived"] and s["collisions"] == 0 and s["end"] == "arrived", s
+    assert s["restarts"] == {"relay": 1} and s["fates_unknown"] == [u], s
+    assert s["culprit"] is None and "Traceback" not in err
+
+
+def test_a_killed_router_on_the_locked_down_bus_restarts_with_its_credentials(tmp_path) -> None:
+    """Mutual TLS and the run's ACL: the supervisor restarts the router with the same arguments
+    (its certificate, the ACL), every component reconnects with its own identity, all arrive."""
+    with Run(tmp_path, "--restart", "on-failure", tls=True) as run:
+        run.at_tick(3)
+        os.kill(child(run.p, "fleet.runtime.router"), signal.SIGKILL)
+        rc, s, err = finish(run.p)
+    assert rc == 0 and s is not None, err
+    assert s["bus"] == "tls" and s["all_arrived"] and s["collisions"] == 0 and s["end"] == "arrived", s
+    assert s["restarts"] == {"router": 1} and [f["action"] for f in s["faults"]] == ["restarted"], s
     assert s["culprit"] is None and "Traceback" not in err

@@ -153,7 +153,8 @@ def test_owners_follow_the_key_table() -> None:
 def test_hmac_keyrings_hold_only_the_secrets_each_component_checks() -> None:
     r = RINGS[auth.HMAC]
     assert set(r["cli"].verify) == {"relay"}
-    assert "cli" not in r["robot-1"].verify and "recorder" not in r["world"].verify
+    assert "cli" not in r["robot-1"].verify and "recorder" not in r["robot-1"].verify
+    assert "recorder" in r["world"].verify and "cli" not in r["world"].verify  # the recorder's Flushed
     assert set(RINGS[auth.ED25519]["cli"].verify) == set(NAMES)  # public keys: harmless
     assert len({k.run_id for k in r.values()}) == 1 and r["world"].run_id != OTHER_RUN[auth.HMAC]["world"].run_id
 
@@ -348,3 +349,76 @@ def test_the_relay_world_and_robots_check_the_live_view_and_the_supervisor_the_r
     control = Sealer(r["foxglove"]).seal(keys.CONTROL, protocol.encode(protocol.Control("pause")), 3)
     for n in ("relay", "world", "robot-1"):
         assert Gate(r[n]).open(keys.CONTROL, control) is not None, n
+
+
+def _sealed(ring: Keyring, key: str, tick: int, seq0: int = 0) -> bytes:
+    return Sealer(ring, seq0).seal(key, b"m", tick)
+
+
+@given(first=st.integers(0, 500), ticks=st.lists(st.integers(0, 600), max_size=30),
+       cmd_tick=st.integers(0, 600))
+@settings(max_examples=80, deadline=None)
+def test_a_clocked_gate_takes_nothing_older_than_its_first_world_tick(first, ticks, cmd_tick) -> None:
+    """A (re)started receiver never saw what came before it: from each clocked sender it takes
+    only envelopes sealed at or after its first world tick minus the slack (so a replay of an
+    earlier one is ``stale``, never fresh), and nothing of theirs before it heard the world; the
+    unclocked supervisor's commands pass as before."""
+    r = RINGS[auth.HMAC]
+    g = Gate(r["relay"], clocked=True)
+    assert g.open("robot/2/withheld", _sealed(r["robot-2"], "robot/2/withheld", first)) is None
+    assert g.rejected == {} and g.unsynced == 1   # dropped, not a rejection: the tick it joined in
+    assert g.open("world/tick", _sealed(r["world"], "world/tick", first)) == b"m"
+    assert g.floor == first - auth.SYNC_SLACK_TICKS and g.clock == first
+    for i, t in enumerate(ticks):
+        got = g.open("robot/2/withheld", _sealed(r["robot-2"], "robot/2/withheld", t, seq0=i))
+        assert (got is not None) == (t >= first - auth.SYNC_SLACK_TICKS and max(ticks[:i + 1]) - t <= auth.WINDOW_TICKS)
+    assert g.open("fleet/control", _sealed(r["supervisor"], "fleet/control", cmd_tick)) == b"m"
+    unclocked = Gate(r["relay"])   # a gate that is not clocked (the world's, the supervisor's) is unchanged
+    assert unclocked.open("robot/2/withheld", _sealed(r["robot-2"], "robot/2/withheld", 0)) == b"m"
+
+
+def test_a_restarted_guard_seals_with_the_world_tick_and_reports_only_after_hearing_it() -> None:
+    """A restarted relay counts from tick 0; its tally must not look stale to the world, which
+    holds the first incarnation's envelopes of tick 100."""
+    r = RINGS[auth.HMAC]
+    world = Gate(r["world"])
+    assert world.open("relay/delivery", _sealed(r["relay"], "relay/delivery", 100)) == b"m"
+    relay = Guard(r["relay"], seq0=1 << 40, report_key=keys.RELAY_REJECTED, clocked=True)
+    relay.open("netem/set", b"junk")
+    assert relay.report(0) == []                                  # it does not know the run's tick
+    assert relay.open("world/tick", _sealed(r["world"], "world/tick", 101)) == b"m"
+    (out,) = relay.seal(relay.report(0), 0)
+    assert world.open_envelope(keys.RELAY_REJECTED, out.payload).tick == 101
+    assert protocol.decode(world.open(keys.RELAY_REJECTED, relay.seal(relay.final_report(0), 0)[0].payload)).counts \
+        == {"malformed": 1}
+    assert world.rejected == {}
+
+
+def test_tallies_tell_a_restarted_incarnation_by_its_seq_even_when_every_count_grew() -> None:
+    t = auth.Tallies()
+    t.add(rej("relay", {"replay": 1}), seq=1000)
+    t.add(rej("relay", {"replay": 2}), seq=1050)            # the same process, 50 messages later
+    assert t.counts()["relay"] == {"replay": 2}
+    t.add(rej("relay", {"replay": 7}), seq=(1 << 39) + 3)    # a new process: a fresh random seq0
+    assert t.counts()["relay"] == {"replay": 9}
+    t.add(rej("relay", {"replay": 8}), seq=(1 << 39) + 9)
+    t.add(rej("relay", {"replay": 1}), seq=5)               # seqs below: another new one
+    assert t.counts()["relay"] == {"replay": 11}
+
+
+@pytest.mark.parametrize("rid", ["²", "٣", "0003", "1" * 5000, " 3", "3 ", "-1", ""])
+def test_a_key_with_a_non_canonical_robot_id_has_no_owner_and_raises_nothing(rid: str) -> None:
+    """``str.isdigit`` accepts '²' and 5000-digit strings, on which ``int()`` raises: a put on
+    ``robot/²/cmd`` must be refused as unowned (wrong-sender), never raise out of a node."""
+    from fleet.wire import keys
+    assert keys.canonical_id(rid) is None
+    assert all(not o.startswith("robot-") for o in owners(f"robot/{rid}/cmd"))
+    assert keys.robot_id_of(f"robot-{rid}") is None
+
+
+def test_attacker_chosen_keys_do_not_grow_the_owner_cache() -> None:
+    from fleet.wire import auth
+    before = len(auth._OWNERS)
+    for i in range(2000):
+        owners(f"junk/{i}/x")
+    assert len(auth._OWNERS) == before

@@ -46,6 +46,7 @@ SPECIAL = {
                                                                                 max_size=2)}),
     ("Summary", "summary"): st.dictionaries(st.text(max_size=6), JSONISH, max_size=4),
     ("Status", "min_distance_m"): st.one_of(FINITE, st.just(math.inf)),
+    ("TickPeriod", "tick_s"): st.floats(protocol.TICK_S_MIN, protocol.TICK_S_MAX),  # else rejected
 }
 
 

@@ -125,3 +125,25 @@ def test_held_back_lines_are_reported_after_a_period_or_at_the_end() -> None:
     bad.reject("malformed packet", "again", 1.2)
     bad.flush(1.3, force=True)
     assert lines[-1] == (WARNING, "world: 1 more malformed packet in the last 0.3 s")
+
+
+@pytest.mark.parametrize("rid", ["²", "0002", "9" * 5000])
+def test_a_sealed_message_on_a_key_with_a_crafted_robot_id_is_counted_not_raised(rid: str) -> None:
+    """An envelope passes the run-id check before its key is looked at, and the run id travels in
+    clear: anyone who copied it could put on ``robot/²/cmd``, where ``int('²')`` raises.  The
+    world's gate must count it as from a sender who may not put there, and live on."""
+    import secrets
+
+    from fleet.wire.auth import Sealer, make_keyrings
+    rings = make_keyrings("hmac", ["world", "relay", "supervisor", "recorder", "cli",
+                                   *(f"robot-{r.robot_id}" for r in SC.robots)], secrets.token_bytes)
+    world = make_world("kinematic", SC.grid, {r.robot_id: (r.start, r.heading) for r in SC.robots},
+                       SC.r_d, SC.e)
+    node = WorldNode(SC, "alpha", world, "kinematic", 0, WorldClock(stall_timeout=None), keyring=rings["world"])
+    key = f"robot/{rid}/cmd"
+    sealed = Sealer(rings["robot-1"]).seal(key, protocol.encode(protocol.Command(0, 1, 0)), 0)
+    source = node.subscriptions()["robot/*/cmd"]
+    for _ in range(REPEAT):
+        node.handle(Received(source, sealed, key), 1.0)
+    tally = node.guard.gate.tally()
+    assert sum(tally.values()) == REPEAT and set(tally) <= {"wrong-sender", "unknown-sender"}, tally
