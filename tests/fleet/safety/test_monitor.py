@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-import fleet.runtime.sim
+import robot_agent.node
 from fleet.cli.main import main
 from fleet.safety.monitor import check_tick
 from robot_agent.abstraction import intended
@@ -34,7 +34,7 @@ def test_each_violation_kind() -> None:
 
 
 def test_a_shield_that_lets_everything_through_is_caught_and_exits_3(monkeypatch, capsys) -> None:
-    real_step = fleet.runtime.sim.step
+    real_step = robot_agent.node.step  # fleet sim drives the robot node cores
 
     def reckless(cfg, state, inbox, sensed, rng, *news):
         res = real_step(cfg, state, inbox, sensed, rng, *news)
@@ -44,7 +44,7 @@ def test_a_shield_that_lets_everything_through_is_caught_and_exits_3(monkeypatch
             return replace(res, applied=u, state=replace(res.state, cell=nxt[0], heading=nxt[1]))
         return res
 
-    monkeypatch.setattr(fleet.runtime.sim, "step", reckless)
+    monkeypatch.setattr(robot_agent.node, "step", reckless)
     assert main(["sim", "--scenario", "paper-n3", "--max-ticks", "60"]) == 3
     assert "VIOLATION" in capsys.readouterr().out
 
