@@ -101,6 +101,8 @@ def show(report: Report, as_json: bool) -> None:
     print(f"  violations {d['violations']}; arrived {d['arrived']}/{d['robots']}; ended: {d['end']}")
     for m in d["mismatches"]:
         print(f"  tally mismatch: {m}")
+    for u in d["undone"]:
+        print(f"  not done before the run ended: {u}")
     for f in d["unexplained_faults"]:
         print(f"  unexplained death: {f}")
     print(f"  verdict: {'ok' if d['ok'] else 'FAILED'}", file=sys.stdout)

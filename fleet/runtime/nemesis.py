@@ -52,7 +52,7 @@ from typing import Any, NamedTuple
 import msgpack
 import zenoh
 
-from fleet.mission.scenario import largest_component, load_map_file, resolve_mapf_file
+from fleet.mission.scenario import from_mapf, largest_component, load_map_file, resolve_mapf_file
 from fleet.runtime.launch import fleet_argv, new_prefix, run_fleet
 from fleet.wire import auth, keys, protocol
 from fleet.wire.zconfig import PUT_LOCKSTEP, free_port, make_config
@@ -167,14 +167,17 @@ def _attack_key(rng: random.Random, kind: str, robots: Sequence[int], insider: i
 def plan(seed: int, robots: Sequence[int], faults: int, attacks: int, insider: int | None = None,
          previous: Sequence[int] = (1, 2, 3)) -> list[Step]:
     """The schedule of ``faults`` faults and about ``attacks`` attack messages (bursts of 4 to
-    max(12, attacks / 10); at most 2 oversized ones a burst), shuffled together.  A step's ``tick`` is its gap: it runs 1 or
-    2 world ticks after the step before it ended (so the schedule keeps inside the run however
-    fast the ticks go while a robot boots); the first one runs at tick 2 + gap."""
+    max(12, attacks / 10); at most 2 oversized ones a burst), shuffled together.  A step's ``tick`` is its gap: a
+    fault runs 1 or 2 world ticks after the step before it ended (and only once every burst
+    landed), a burst 0 or 1 (so the schedule fits a mission of about 100 ticks, and keeps inside
+    the run however fast the ticks go while a robot boots).  With at least six faults, each kind
+    comes once (:func:`_every_kind`)."""
     rng = random.Random(seed)
     steps: list[Step] = []
     kills: Counter = Counter()
     gone: set[str] = set()
-    for f in _every_kind(rng, robots, faults, kills, gone) + [None] * max(0, faults - len(FAULT_KINDS)):
+    every = _every_kind(rng, robots, faults, kills, gone)
+    for f in every + [None] * (faults - len(every)):
         f = f or _pick_fault(rng, robots, kills, gone)
         if f is not None:
             steps.append(FaultStep(rng.randint(1, 2), f.kind, f.target))
@@ -183,7 +186,7 @@ def plan(seed: int, robots: Sequence[int], faults: int, attacks: int, insider: i
     while left > 0:
         kind = rng.choice(ATTACKS)
         n = min(left, 2 if kind == "oversized" else rng.randint(4, max(12, attacks // 10)))
-        steps.append(AttackStep(rng.randint(1, 2), kind, _attack_key(rng, kind, robots, insider, previous), n))
+        steps.append(AttackStep(rng.randint(0, 1), kind, _attack_key(rng, kind, robots, insider, previous), n))
         left -= n
     rng.shuffle(steps)
     it = iter(in_order)   # the faults keep their order: nothing after a robot's stop
@@ -426,11 +429,14 @@ class Client:
         self.history: dict[str, deque[Heard]] = {}
         self.reports: dict[str, dict[str, int]] = {}
         self.tick_at: dict[int, float] = {}
+        self._newest = -1
         self.ticks: list[protocol.Tick] = []
         self.status: protocol.Status | None = None
         self.alive: dict[str, float] = {}
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._mine: set[int] = set()   # hashes of what it put: its own shots come back, never replayed
+        self.ignore: set[int] = self._mine  # the observer ignores the attacker's shots (forged Ticks)
+        self.poses: dict[int, tuple[int, int]] = {}   # robot -> its newest cell
         n = len(prefix) + 1
         self._subs = [self.session.declare_subscriber(keys.full(prefix, "**"),
                                                       lambda s: self._on(str(s.key_expr)[n:], s.payload.to_bytes())),
@@ -450,7 +456,9 @@ class Client:
 
     def _on(self, rel: str, data: bytes) -> None:
         msg = None
-        if rel in (keys.TICK, keys.STATUS, keys.RELAY_REJECTED) or keys.topic_of("", rel) == keys.ROBOT_REJECTED:
+        if hash(data) in self.ignore:
+            return
+        if rel in (keys.TICK, keys.STATUS, keys.POSES, keys.RELAY_REJECTED) or keys.topic_of("", rel) == keys.ROBOT_REJECTED:
             try:
                 msg = protocol.decode(auth.peek(data) or data)
             except protocol.MessageError:
@@ -464,6 +472,12 @@ class Client:
             if isinstance(msg, protocol.Tick):
                 self.ticks.append(msg)
                 self.tick_at.setdefault(msg.tick, now)
+                self._newest = max(self._newest, msg.tick)
+            elif isinstance(msg, protocol.Poses):
+                try:
+                    self.poses.update({int(row[0]): (int(row[4]), int(row[5])) for row in msg.poses})
+                except (TypeError, ValueError, IndexError):
+                    pass
             elif isinstance(msg, protocol.Rejected):
                 self.reports[msg.component] = dict(msg.counts)
             elif isinstance(msg, protocol.Status):
@@ -475,7 +489,7 @@ class Client:
             return self.cond.wait_for(pred, timeout)
 
     def last_tick(self) -> int:
-        return self.ticks[-1].tick if self.ticks else -1
+        return self._newest
 
     def put(self, rel: str, payload: bytes) -> None:
         """Put reliably, blocking rather than dropping (so every receiver gets every shot)."""
@@ -547,6 +561,14 @@ def capture_previous_run(workdir: Path) -> dict[str, bytes]:
         _reap(p)
 
 
+def _signal(pid: int, sig: int) -> None:
+    """Signal ``pid`` if it still exists (the run may have ended meanwhile)."""
+    try:
+        os.kill(pid, sig)
+    except ProcessLookupError:
+        pass
+
+
 def _env(workdir: Path) -> dict[str, str]:
     """``fleet run``'s environment: its log directory and run note inside ``workdir``."""
     return dict(os.environ, TMPDIR=str(workdir), FLEET_RUN_FILE=str(workdir / "current-run.json"))
@@ -574,7 +596,7 @@ class Options:
     mission: str = "far"          # far: every target far from its start (far_scen); random: fleet run's
     halt_after: int = 3
     restart_window: float = 60.0
-    max_ticks: int = 20000
+    max_ticks: int = 2000         # a mission takes about 100 ticks; a run stuck past this fails
     run_timeout: float = 3600.0   # a failure guard on the whole fleet run
 
 
@@ -640,12 +662,15 @@ class Nemesis:
             p = subprocess.Popen(fleet_argv(*self.argv(endpoint, prefix, certs)), stdout=out, stderr=err,
                                  env=_env(wd))
         self.p, self.prefix = p, prefix
+        scen = str(wd / "far.scen") if o.mission == "far" else None
+        self.targets = {r.robot_id: r.target for r in from_mapf(o.map_name, scen, o.robots, o.seed).robots}
         obs = att = None
         try:
             obs = self.obs = Client(endpoint, prefix, None if certs is None else str(certs / f"{OBSERVER}.json"),
                                     token=OBSERVER)
             att = self.att = Client(endpoint, prefix, None if certs is None
                                     else str(certs / f"robot-{self.insider}.json"))
+            obs.ignore = att._mine
             self._go(steps, previous)
             p.wait(timeout=o.run_timeout)
         finally:
@@ -804,7 +829,21 @@ class Nemesis:
             if want:
                 self._until(lambda: self.obs.reports.get(target) == dict(want))
 
+    def _parked(self, planned: str) -> str:
+        """The robot to stop for good: one parked at its target, once one is (a robot halted for
+        good mid-way walled another off from its target: seed 2, 16 robots, a deadlock to
+        --max-ticks), else ``planned`` (the run ended first)."""
+        def home() -> list[str]:
+            got = sorted(f"robot-{r}" for r, c in self.obs.poses.items() if self.targets.get(r) == c)
+            return [r for r in got if r not in self.stopped and r not in self.down]
+        self._until(lambda: bool(home()))
+        with self.obs.cond:
+            parked = home()
+        return self.rng.choice(parked) if parked else planned
+
     def _fault(self, step: FaultStep) -> None:
+        if step.kind == "term":
+            step = FaultStep(step.tick, step.kind, self._parked(step.target))
         self._landed(step.target)
         pid = child_pid(self.p.pid, step.target)
         if pid is None:
@@ -822,7 +861,7 @@ class Nemesis:
             try:
                 self._until(lambda: self._halted_from(int(step.target[6:]), f.tick) is not None)
             finally:
-                os.kill(pid, signal.SIGCONT)
+                _signal(pid, signal.SIGCONT)
             self._until(lambda: step.target in self.obs.alive)
             back = self.obs.last_tick() + BACK_TICKS
             self._until(lambda: self.obs.last_tick() >= back)
@@ -981,9 +1020,17 @@ class Report:
     def violations(self) -> int:
         return int((self.summary or {}).get("collisions", -1))
 
+    def undone(self) -> list[str]:
+        """What the schedule planned and the run ended before (an unexercised schedule fails)."""
+        faults = sum(isinstance(x, FaultStep) for x in self.steps)
+        attacks = sum(x.count for x in self.steps if isinstance(x, AttackStep))
+        out = [f"{faults - len(self.injected)} of {faults} faults"] if len(self.injected) < faults else []
+        tried = sum(self.attacks.values())
+        return out + ([f"{attacks - tried} of {attacks} attack messages"] if tried < attacks else [])
+
     @property
     def ok(self) -> bool:
-        return (self.summary is not None and self.violations == 0 and not self.gaps["beyond"]
+        return (self.summary is not None and self.violations == 0 and not self.gaps["beyond"] and not self.undone()
                 and not self.mismatches() and not self.unexplained() and not self.unarrived())
 
     def as_dict(self) -> dict[str, Any]:
@@ -1001,4 +1048,4 @@ class Report:
                 "unarrived": self.unarrived(), "ticks_lost_in_restarts": len(self.gaps["in_restarts"]),
                 "ticks_lost_beyond": self.gaps["beyond"], "segments": self.gaps["segments"],
                 "verify_status": self.verified[0], "mismatches": self.mismatches(),
-                "unexplained_faults": self.unexplained(), "ok": self.ok}
+                "unexplained_faults": self.unexplained(), "undone": self.undone(), "ok": self.ok}

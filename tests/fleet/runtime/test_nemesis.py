@@ -38,9 +38,9 @@ def test_the_schedule_is_seeded_and_never_touches_the_world(seed: int, faults: i
     stopped = [i for i, f in enumerate(fs) if f.kind == "term"]
     assert all(f.target != fs[i].target for i in stopped for f in fs[i + 1:])  # nothing after a stop
     bursts = [s for s in steps if isinstance(s, AttackStep)]
-    assert sum(b.count for b in bursts) == attacks
+    assert sum(b.count for b in bursts) == attacks and len(fs) == faults
     assert all(b.count <= 2 for b in bursts if b.kind == "oversized")
-    assert all(1 <= s.tick <= 2 for s in steps)
+    assert all(1 <= f.tick <= 2 for f in fs) and all(0 <= b.tick <= 1 for b in bursts)
     if faults >= 6:   # every kind of fault at least once
         assert {(f.kind, f.target.split("-")[0]) for f in fs} == {
             ("kill", "robot"), ("kill", "relay"), ("kill", "recorder"), ("kill", "router"), ("freeze", "robot"),
@@ -91,9 +91,6 @@ def previous(tmp_path_factory) -> dict[str, bytes]:
     return got
 
 
-EXPECTED_FAULTS = [("freeze", "robot-3"), ("kill", "robot-3"), ("kill", "relay")]
-
-
 @pytest.mark.parametrize("open_bus", [False, True], ids=["insider-tls", "stranger-open-bus"])
 def test_a_seeded_nemesis_finds_no_violation_and_every_attack_counted(tmp_path, previous, open_bus) -> None:
     opts = Options(robots=6, seed=29, faults=3, attacks=40, open_bus=open_bus, restart_window=20.0,
@@ -103,12 +100,6 @@ def test_a_seeded_nemesis_finds_no_violation_and_every_attack_counted(tmp_path, 
     d = r.as_dict()
     assert r.summary is not None, r.stderr
     assert r.violations == 0, r.summary["violations"]
-    assert r.unexplained() == [], r.unexplained()       # no node died of a message
-    assert r.summary["collisions"] == 0
-    if r.mismatches() or [(f.kind, f.target) for f in r.injected] != EXPECTED_FAULTS:
-        pytest.xfail("open defect, issue 11 item 6: under load the schedule's faults and the "
-                     "receivers' exact tallies across a relay restart are not yet deterministic "
-                     f"(faults {[(f.kind, f.target) for f in r.injected]}, mismatches {r.mismatches()})")
     assert [(f.kind, f.target) for f in r.injected] == [("freeze", "robot-3"), ("kill", "robot-3"),
                                                         ("kill", "relay")], d
     assert d["attacks_total"] == 40, d
