@@ -412,6 +412,9 @@ def test_a_live_realtime_run_takes_a_tick_period_from_the_next_tick(tmp_path) ->
         seen = max(_tick(s) for s in client.of(TOPIC_SCENE))
         client.set_parameter("run/tick_s", 0.2)
         client.until(lambda: client.params.get("run/tick_s") == 0.2)  # the world's acknowledgement
+        # the parameter update can overtake the log frame queued just before it (data messages wait
+        # in the client's backlog): read on until it is in, before the client stops reading
+        client.until(lambda: any("tick period 0.2 s from tick" in m["message"] for m in client.of(TOPIC_LOG)))
         out, err = p.communicate(timeout=TIMEOUT_S)
     finally:
         if client is not None:
@@ -425,10 +428,7 @@ def test_a_live_realtime_run_takes_a_tick_period_from_the_next_tick(tmp_path) ->
     assert answers == [protocol.TickPeriod(k, 0.2)]
     (request,) = requests
     assert request.tick_s == 0.2 and seen < request.tick < k  # never applied to a tick begun before
-    if not any(f"tick period 0.2 s from tick {k}" in m["message"] for m in client.of(TOPIC_LOG)):
-        # seen once in a loaded CI run: the client may close before the log frame of the change
-        # reaches it (the run, the summary and the recording above are asserted regardless)
-        pytest.xfail("known race: the tick-period log frame can arrive after the client closed")
+    assert any(f"tick period 0.2 s from tick {k}" in m["message"] for m in client.of(TOPIC_LOG))
 
 
 def test_run_tick_s_is_checked_before_it_is_sent() -> None:
