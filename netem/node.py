@@ -30,8 +30,6 @@ from netem.settings import NetemSettings, SettingsError
 from robot_agent.packet import PacketError
 
 
-TICK_SLACK = 8  # how far ahead of the relay's tick a robot's packet may be
-
 class Source(enum.Enum):
     """Which subscription a received message came from."""
 
@@ -226,7 +224,7 @@ class RelayNode:
         if sender is None:
             return []
         tick = self._tick_of(ev, sender, now)
-        if tick > self.tick + TICK_SLACK:  # a robot sends for the tick it acts in: a packet far
+        if tick > self.tick + protocol.TICK_SLACK:  # a robot sends for the tick it acts in: a packet far
             self.bad.reject("tick out of window",  # ahead is forged, and kept it grows memory
                             f"robot {sender}: tick {tick} far ahead of {self.tick}", now)
             return []
@@ -264,13 +262,10 @@ class RelayNode:
 
     def _sender(self, ev: Received, now: float) -> int | None:
         """The robot of ``robot/I/packet`` or ``robot/I/withheld``, when it is one of the fleet."""
-        parts = ev.key.split("/")
-        who = parts[1] if len(parts) >= 3 else ev.key
-        try:
-            sender = int(who)
-        except ValueError:
+        sender = keys.robot_of_key(ev.key)
+        if sender is None:
             self.bad.reject("non-numeric robot key", f"{ev.source.value} from a non-numeric robot key "
-                                                     f"{who[:40]!r}", now)
+                                                     f"{ev.key[:40]!r}", now)
             return None
         if sender not in self.expect:
             self.bad.reject("unknown robot", f"{ev.source.value} from unknown robot {sender} dropped", now)
@@ -291,7 +286,7 @@ class RelayNode:
             tick = self.expect[sender]
             self.bad.reject(f"malformed {ev.source.value}", f"malformed {ev.source.value} from robot "
                                                             f"{sender} (forwarded as tick {tick}): {exc}", now)
-        if tick <= self.tick + TICK_SLACK:  # a far tick is refused by the caller: it moves nothing
+        if tick <= self.tick + protocol.TICK_SLACK:  # a far tick is refused by the caller: it moves nothing
             self.expect[sender] = max(self.expect[sender], tick + 1)
         return tick
 

@@ -64,7 +64,6 @@ class Source(enum.Enum):
     FLUSHED = "flushed"  # the recorder's acknowledgement (protocol.Flushed): its back-pressure
 
 
-TICK_SLACK = 8  # how far from the world's tick a robot's message may be (docs/reliability.md)
 ROBOT_SOURCES = (Source.COMMAND, Source.DECISION, Source.DIGEST, Source.REJOIN)  # on robot/I/*
 OTHERS_ARRIVED = "others arrived"  # the end: every robot arrived but the halted ones
 
@@ -132,10 +131,7 @@ def component_robot(name: str) -> int | None:
 
 def robot_of(key: str) -> int | None:
     """The robot id a relative key names (``robot/3/cmd`` -> 3), None when it names none."""
-    parts = key.split("/")
-    if len(parts) != 3 or parts[0] != "robot":
-        return None
-    return keys.canonical_id(parts[1])  # int() alone takes " 3", "³" raises, 5000 digits raise
+    return keys.robot_of_key(key)
 
 
 def sensed_states(sc: Scenario, report: WorldTickReport) -> dict[int, State]:
@@ -417,7 +413,7 @@ class WorldNode:
         if src in ROBOT_SOURCES and not self._from_named(src, ev.key, msg, now):
             return
         tick = getattr(msg, "tick", None)
-        if src in ROBOT_SOURCES and isinstance(tick, int) and not self.k - TICK_SLACK <= tick <= self.k + TICK_SLACK:
+        if src in ROBOT_SOURCES and isinstance(tick, int) and abs(tick - self.k) > protocol.TICK_SLACK:
             # a robot acts on Tick(k): anything far from k is forged or stale, and kept it would
             # grow cmds/decisions/digests without bound (_forget only drops ticks below k - 1)
             self.bad.reject("tick out of window", f"{ev.key}: tick {tick} far from {self.k}", now)

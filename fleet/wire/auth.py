@@ -110,7 +110,7 @@ def owners(key: str) -> frozenset[str]:
     if got is None:
         out = {c for c, pats in keys.PUTS.items() if any(_matches(p, key) for p in pats)}
         parts = key.split("/")
-        rid = keys.canonical_id(parts[1]) if len(parts) == 3 and parts[0] == "robot" else None
+        rid = keys.robot_of_key(key)
         if rid is not None:
             if f"robot/*/{parts[2]}" != keys.DELIVERED:  # every robot key but its inbox is its own
                 out.add(robot_name(rid))

@@ -113,6 +113,13 @@ def canonical_id(text: str) -> int | None:
     return int(text) if ROBOT_ID_RE.fullmatch(text) else None
 
 
+def robot_of_key(key: str) -> int | None:
+    """The robot a relative key names (``robot/3/cmd`` -> 3); None when it names none, or not
+    canonically (see :func:`canonical_id`)."""
+    parts = key.split("/")
+    return canonical_id(parts[1]) if len(parts) == 3 and parts[0] == "robot" else None
+
+
 def robot_id_of(component: str) -> int | None:
     """``robot-3`` -> 3; None for a component that is not a robot."""
     name, _, num = component.partition("-")

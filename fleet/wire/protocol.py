@@ -23,6 +23,7 @@ import msgspec
 from robot_agent.packet import decode_packet
 
 SCHEMA_VERSION = 1
+TICK_SLACK = 8  # how far from a receiver's tick a robot's message may be: further is forged or stale
 
 
 MAX_MESSAGE_BYTES = 8 << 20  # the largest message: a long run's Summary (paths) or a big Delivery

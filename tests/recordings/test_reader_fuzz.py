@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from recordings.__main__ import main
 from recordings.reader import MAGIC
+import cli
 
 FUZZ = settings(max_examples=40, deadline=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
@@ -26,11 +27,7 @@ def recording() -> bytes:
 
 
 def run_cli(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str]:
-    try:
-        code = main(argv)
-    except SystemExit as exc:
-        code = exc.code
-    return code, capsys.readouterr().err
+    return cli.run_cli(main, argv, capsys)
 
 
 def check(code: int, err: str, ok: tuple[int, ...]) -> None:

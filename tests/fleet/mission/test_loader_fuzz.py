@@ -22,6 +22,7 @@ from fleet.cli.main import main
 from fleet.mission.scenario import MAPS_DIR, MAX_MAP_CELLS, max_file_bytes
 from fleet.mission.spec import RunSpec, write_spec
 from fleet.mission.scenario import load_scenario
+import cli
 
 FUZZ = settings(max_examples=60, deadline=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
@@ -40,12 +41,7 @@ heading = 0
 
 
 def run_cli(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str]:
-    """``fleet ARGV`` in this process: (exit status, stderr); argparse's own errors exit."""
-    try:
-        code = main(argv)
-    except SystemExit as exc:
-        code = exc.code
-    return code, capsys.readouterr().err
+    return cli.run_cli(main, argv, capsys)
 
 
 def assert_one_line_exit_2(code: int, err: str, where: str) -> None:

@@ -10,12 +10,14 @@ replayed or wrong-sender message was counted by exactly the receivers subscribed
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import stat
 import subprocess
 import sys
 import threading
 from collections import Counter
+from collections.abc import Iterator
 
 import zenoh
 from tap import alive_pids, fleet_argv, new_prefix
@@ -42,6 +44,22 @@ def finish(p: subprocess.Popen) -> tuple[int, dict | None, str]:
     out, err = p.communicate(timeout=GUARD_S)
     lines = [ln for ln in out.splitlines() if ln.strip()]
     return p.returncode, (json.loads(lines[-1]) if lines else None), err
+
+
+@contextlib.contextmanager
+def attacked_run(prefix: str, endpoint: str, record: str, started: bool = True) -> Iterator[tuple[subprocess.Popen, "Attacker"]]:
+    """A ``fleet run`` and an :class:`Attacker` on its bus (``started``: once tick 1 is heard);
+    the attacker's session is closed and the run killed if it is still up, whatever happens."""
+    p = start_run(prefix, endpoint, record)
+    a = Attacker(endpoint, prefix)
+    try:
+        if started:
+            assert a.wait_tick(1), "the fleet did not start"
+        yield p, a
+    finally:
+        a.close()
+        if p.poll() is None:
+            p.kill()
 
 
 class Attacker:
@@ -151,16 +169,9 @@ def assert_safe_and_arrived(s: dict) -> None:
 def test_forged_moved_replayed_packets_commands_and_controls_are_counted_and_ignored(tmp_path) -> None:
     prefix, ep = new_prefix("attack"), f"tcp/127.0.0.1:{free_port()}"
     rec = str(tmp_path / "attacked.mcap")
-    p = start_run(prefix, ep, rec)
-    a = Attacker(ep, prefix)
-    try:
-        assert a.wait_tick(1), "the fleet did not start"
+    with attacked_run(prefix, ep, rec) as (p, a):
         attack(a)
         rc, s, err = finish(p)
-    finally:
-        a.close()
-        if p.poll() is None:
-            p.kill()
     assert rc == 0 and s is not None, err
     assert_safe_and_arrived(s)
     got = s["auth"]["rejected"]
@@ -174,14 +185,8 @@ def test_forged_moved_replayed_packets_commands_and_controls_are_counted_and_ign
 def test_a_whole_earlier_run_replayed_into_a_new_run_is_wrong_run(tmp_path) -> None:
     prefix1, prefix2 = new_prefix("capture"), new_prefix("replayed")
     ep1, ep2 = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
-    p = start_run(prefix1, ep1, str(tmp_path / "first.mcap"))
-    spy = Attacker(ep1, prefix1)
-    try:
+    with attacked_run(prefix1, ep1, str(tmp_path / "first.mcap"), started=False) as (p, spy):
         rc, s1, err = finish(p)
-    finally:
-        spy.close()
-        if p.poll() is None:
-            p.kill()
     assert rc == 0 and s1 is not None, err
     captured = [(r, d) for r, d in spy.heard
                 if keys.topic_of("", r) in (keys.PACKET, keys.COMMAND) or r == keys.CONTROL]
@@ -191,17 +196,10 @@ def test_a_whole_earlier_run_replayed_into_a_new_run_is_wrong_run(tmp_path) -> N
     assert n_packets >= 4 * 40 and n_cmds >= 4 * 40 and n_control >= 1  # a whole run's worth
 
     rec = str(tmp_path / "second.mcap")
-    p = start_run(prefix2, ep2, rec)
-    a = Attacker(ep2, prefix2)
-    try:
-        assert a.wait_tick(1), "the fleet did not start"
+    with attacked_run(prefix2, ep2, rec) as (p, a):
         for rel, data in captured:  # (b) the earlier run's sealed messages, on the same keys
             a.put(rel, data)
         rc, s, err = finish(p)
-    finally:
-        a.close()
-        if p.poll() is None:
-            p.kill()
     assert rc == 0 and s is not None, err
     assert_safe_and_arrived(s)
     got = s["auth"]["rejected"]
@@ -231,11 +229,8 @@ def test_rejections_counted_late_in_the_run_reach_the_summary(tmp_path) -> None:
     counts after its last once-a-tick report (and after the world's summary) still reaches the
     printed summary, through the final tally each puts as it stops."""
     prefix, ep = new_prefix("late"), f"tcp/127.0.0.1:{free_port()}"
-    p = start_run(prefix, ep, str(tmp_path / "late.mcap"))
-    a = Attacker(ep, prefix)
     names = [f"robot-{i}" for i in range(1, 5)] + ["relay"]
-    try:
-        assert a.wait_tick(1), "the fleet did not start"
+    with attacked_run(prefix, ep, str(tmp_path / "late.mcap")) as (p, a):
         done = 0
         while True:
             with a.cond:  # one burst per Poses heard, until the world's summary
@@ -248,10 +243,6 @@ def test_rejections_counted_late_in_the_run_reach_the_summary(tmp_path) -> None:
         rc, s, err = finish(p)
         with a.cond:
             a.cond.wait_for(lambda: set(heard_tallies(a)[0]) >= set(names), GUARD_S)
-    finally:
-        a.close()
-        if p.poll() is None:
-            p.kill()
     assert rc == 0 and s is not None, err
     assert_safe_and_arrived(s)
     finals, world_view = heard_tallies(a)
