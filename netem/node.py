@@ -104,6 +104,7 @@ class RelayNode:
         self.late: dict[int, dict[int, list[bytes]]] = {}  # lock-step: arrival tick -> receiver -> copies
         self.expect: dict[int, int] = {i: 0 for i in self.roster}  # next tick per sender
         self.tick = 0                 # lock-step: next tick to deliver; realtime: world's tick
+        self.last_delivered: tuple[int, tuple[Out, ...]] | None = None  # re-sent when the world lost it
         self.timers: list[tuple[float, int, int, int, tuple[bytes, ...]]] = []  # realtime, a heap
         self.seq = 0
         self.forwarded = self.dropped = 0
@@ -254,6 +255,11 @@ class RelayNode:
         elif isinstance(msg, protocol.Missed) and ev.source is Source.MISSED and not self.realtime:
             if msg.tick >= self.tick:
                 self.excused.setdefault(msg.tick, {}).update({int(r): msg.reason for r in msg.robots})
+            elif msg.reason == protocol.RELAY_GONE and self.last_delivered is not None \
+                    and self.last_delivered[0] == msg.tick:
+                # the world never got our tick: the router died with it in flight (we did not
+                # restart, so we hold it): the same inboxes and Delivery again, sealed afresh
+                return list(self.last_delivered[1])
             return self._deliver_ready()
         elif not isinstance(msg, (protocol.Control, protocol.Tick, protocol.TickPeriod)):
             self.bad.reject(f"unexpected on {ev.source.value}",
@@ -372,6 +378,7 @@ class RelayNode:
             self.forwarded += len(pk)
             out.append(Out(self.k_delivered[j], protocol.encode(protocol.Inbox(k, j, tuple(pk), True))))
         out.append(Out(keys.DELIVERY, protocol.encode(protocol.Delivery(k, tuple(rows)))))
+        self.last_delivered = (k, tuple(o for o in out if o.key != keys.NETEM_STATE))
         return out
 
     # -- realtime ----------------------------------------------------------------------------

@@ -121,6 +121,8 @@ class RobotNode:
         self.state = RobotState.initial(*start)
         self.sensed: dict[int, State] = {}       # tick -> my pose the world reported
         self.finals: set[int] = set()            # ticks whose final inbox came (lock-step)
+        self.duplicate_inboxes = 0               # final inboxes of a tick already taken in
+        self.last_final = -1                     # lock-step: the newest final inbox's tick
         self.pending: list[Packet | bytes] = []  # delivered since the last step
         self.news: dict[int, TickNews] = {}      # tick -> its halted/rejoined robots
         self.latest_tick = -1                    # the newest Tick the world started
@@ -271,7 +273,14 @@ class RobotNode:
         self.bad.reject("no pose for me", f"no pose for me in Poses({msg.tick})", now, ERROR)
 
     def _on_inbox(self, msg: protocol.Inbox) -> list[Out]:
-        """Queue the packets; under lock-step alpha a final inbox completes tick k+1's digest."""
+        """Queue the packets; under lock-step alpha a final inbox completes tick k+1's digest.
+        A final inbox of a tick already taken in (the relay re-sends a delivery the world lost
+        with a dead router) is dropped: its packets are in, and its digest was sent."""
+        if msg.final and not self.realtime:
+            if msg.tick <= self.last_final:  # lock-step final inboxes come in tick order
+                self.duplicate_inboxes += 1
+                return []
+            self.last_final = msg.tick
         self.pending.extend(self._open_packets(msg.packets))
         if not msg.final:
             return []

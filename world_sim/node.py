@@ -978,7 +978,7 @@ class WorldNode:
         out = [Out(keys.TICK, self.last_tick)]
         if self.phase in (WorldPhase.WAITING_FOR_DELIVERY, WorldPhase.LAST_DELIVERY) \
                 and self.k - 1 not in self.delivered:
-            out.append(Out(keys.MISSED, protocol.encode(protocol.Missed(self.k - 1, self.roster, "lost"))))
+            out.append(Out(keys.MISSED, protocol.encode(protocol.Missed(self.k - 1, self.roster, protocol.RELAY_GONE))))
         return out
 
     def _halting_summary(self) -> dict:

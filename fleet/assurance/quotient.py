@@ -90,6 +90,9 @@ class Quotient:
         self._splits: dict[tuple, tuple] = {}                        # interned splits
         self._fmemo: dict[tuple, tuple] = {}                         # link fates -> splits
         self._goal = {i: model.cfgs[i].controller.at_goal for i in self.roster}
+        self._dmemo: dict[tuple, tuple] = {}                         # sent packets -> deliveries
+        self._empty = model._multiset(())                            # nothing left in flight
+        self._factored = model.opts.max_late == 0
 
     # ----- classes -----
     def class_of(self, ckey: int) -> int:
@@ -161,6 +164,42 @@ class Quotient:
         hit = self._fmemo[fk] = tuple(out)
         return hit
 
+    def _deliveries(self, sent: tuple[tuple[int, int], ...]) -> tuple[tuple[int, ...], ...]:
+        """With nothing late (``--max-late 0``) and nothing left in flight: per robot the
+        interned deliveries it can get this tick, one per subset of the packets sent to it (the
+        order of :meth:`_split`). Links into different robots are independent, so the splits of
+        :meth:`_fates` are exactly the product of these, one per link-fate combination."""
+        hit = self._dmemo.get(sent)
+        if hit is not None:
+            return hit
+        m = self.m
+        order = m._pe_order.__getitem__
+        per = []
+        for r in self.roster:
+            mine = [pid for s, pid in sent if s != r]
+            gots = []
+            for keep in product((False, True), repeat=len(mine)):
+                es = sorted((m._entry(0, r, pid) for pid, k in zip(mine, keep) if k), key=order)
+                gots.append(self._gots.add(tuple(m._pe.items[e][2] for e in es)))
+            per.append(tuple(gots))
+        hit = self._dmemo[sent] = tuple(per)
+        return hit
+
+    def _product(self, rids, scodes, gots_per, rows) -> list[int]:
+        """The successor classes of one (outcome per robot, stayed set): the product over the
+        robots of their parts, one per delivery (the factored form of ``_fates`` + ``_join``)."""
+        pmemo, acc = self._pmemo, [self._empty]
+        for n in range(len(rids)):
+            sh, lst = self._sh[n], []
+            for g in gots_per[n]:
+                pk = (n, rids[n], scodes[n], g, rows[n])
+                p = pmemo.get(pk)
+                if p is None:
+                    p = pmemo[pk] = self._part(n, rids[n], scodes[n], g, rows[n])
+                lst.append(p << sh)
+            acc = [a | b for a in acc for b in lst] if len(lst) > 1 else [a | lst[0] for a in acc]
+        return acc
+
     def _part(self, n: int, rid: int, scode: int, gid: int, row: int) -> int:
         """Robot ``roster[n]``'s part: its step's outcomes and the monitor's verdicts (search frame)."""
         from fleet.assurance.check import BASE
@@ -208,6 +247,7 @@ class Quotient:
         whys = [dict(p.why) for p in parts]
         sdec, goal = m._sdec, self._goal
         nr = len(roster)
+        factored = self._factored and not rest  # nothing late: the fates factor per receiver
         vmemo: dict[tuple, list] = {}
         for picks in product(*(p.outs for p in parts)):
             mult = 1
@@ -232,8 +272,11 @@ class Quotient:
                     why = {i: WHY[whys[n][c]] for n, (i, c) in enumerate(zip(roster, cells)) if c != before[i]}
                     viols = vmemo[cells] = check_tick(BASE, before, dict(zip(roster, cells)), announced, {}, {}, why)
                 at_goal = all(goal[i](sdec[s]) for i, s in zip(roster, scodes))
-                splits = self._fates(rest, tuple(sent))
-                yield 0, [self._join(rids, scodes, sp, rows) for sp in splits], mult, viols, at_goal, None
+                if factored:
+                    succ = self._product(rids, scodes, self._deliveries(tuple(sent)), rows)
+                else:
+                    succ = [self._join(rids, scodes, sp, rows) for sp in self._fates(rest, tuple(sent))]
+                yield 0, succ, mult, viols, at_goal, None
 
     def at_goal(self, key: int) -> bool:
         return all(self._goal[i](self.m._sdec[self._parts.items[(key >> sh) & M32].scode])

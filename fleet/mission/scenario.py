@@ -252,6 +252,8 @@ def validate(sc: Scenario, origin: str = "scenario") -> None:
     if not sc.r_d > 0:
         raise UserError(f"{origin}: robot_radius", f"must be positive, got {sc.r_d} (a point robot has no "
                         "negative barrier on an occupied cell, Eq. 32)")
+    if not 0 <= sc.e < math.inf:  # every path in (TOML, run spec) passes here, not only the TOML reader
+        raise UserError(f"{origin}: position_error", f"must be finite and >= 0, got {sc.e}")
     if not sc.g > 2 * (sc.r_d + sc.e):
         raise UserError(f"{origin}: grid", f"g = {sc.g} must exceed 2(r_d + e) = {2 * (sc.r_d + sc.e):.4f} (Eq. 31)")
     starts: dict[Cell, int] = {}

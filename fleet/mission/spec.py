@@ -85,7 +85,7 @@ def scenario_from_data(d: dict, origin: str) -> Scenario:
     """Inverse of :func:`scenario_data`; UserError naming the field on bad data."""
     try:
         gd = d["grid"]
-        grid = GridMap.from_rows(list(gd["rows"]), float(gd["g"]), tuple(int(v) for v in gd["origin"]))
+        grid = GridMap.from_rows(list(gd["rows"]), float(gd["g"]), _cell(gd["origin"]))
         robots = tuple(RobotSpec(int(r["id"]), _cell(r["start"]), int(r["heading"]), _cell(r["target"]),
                                  None if r["target_heading"] is None else int(r["target_heading"]))
                        for r in d["robots"])

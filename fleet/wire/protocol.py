@@ -205,10 +205,15 @@ class Rejoin:
     nonce: int
 
 
+RELAY_GONE = "relay gone"  # Missed's reason when the world saw the relay's token go and come back
+
+
 @dataclass(frozen=True)
 class Missed:
     """World -> relay: tick ``tick`` goes on without these robots' packets (their command missed
-    it, they are gone, or the relay restarted); a row without a packet gets ``reason``."""
+    it, they are gone, or the relay restarted); a row without a packet gets ``reason``.  With
+    ``RELAY_GONE`` for the tick whose delivery the world awaits, a relay that survived (the router
+    died with its delivery in flight) sends that delivery again; a restarted one closes it blind."""
 
     tick: int
     robots: tuple[int, ...]

@@ -250,3 +250,26 @@ def test_a_packet_far_ahead_of_the_relays_tick_is_counted_and_moves_nothing() ->
     node.handle(sent(2, 0), 0.0)
     out = node.handle(sent(3, 0), 0.0)
     assert [d.tick for d in of(out, protocol.Delivery)] == [0]  # tick 0 still closes as usual
+
+
+def missed(k: int, reason: str = protocol.RELAY_GONE) -> Received:
+    return Received(Source.MISSED, protocol.encode(protocol.Missed(k, ROSTER, reason)), keys.MISSED)
+
+
+def test_a_delivery_the_world_lost_is_sent_again_and_only_the_last_one() -> None:
+    """A router that died with Delivery(k) in flight: the world says Missed(k, "lost") when the
+    relay is back on the bus. A relay that did not restart holds tick k: the same inboxes and the
+    same Delivery again (a restarted one has nothing and delivers tick k blind, as before)."""
+    node = RelayNode(ROSTER, LossNetwork(3, LinkSpec(0.3, None, 0.0, 0.0, 0.0)), False)
+    outs = {}
+    for k in range(2):
+        for i in ROSTER:
+            out = node.handle(sent(i, k), 0.0)
+        outs[k] = out
+    again = node.handle(missed(1), 0.0)
+    same = lambda out: [(key, protocol.decode(b)) for key, b in out if key != keys.NETEM_STATE]
+    assert same(again) == same(outs[1]) and again[-1][0] == keys.DELIVERY
+    assert node.handle(missed(0), 0.0) == []              # an older tick: nothing held
+    assert node.handle(missed(1, "lost"), 0.0) == []       # only on the world's word that the
+    assert node.handle(missed(1, "withheld"), 0.0) == []   # relay was gone, no other excuse
+    assert node.tick == 2                                  # and nothing moved on

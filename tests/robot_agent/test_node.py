@@ -107,6 +107,23 @@ def test_lockstep_waits_for_the_final_inbox_of_the_tick_before() -> None:
     assert protocol.decode(out[0][1]).tick == 1
 
 
+def test_a_final_inbox_sent_again_is_dropped_before_and_after_its_step() -> None:
+    """The relay re-sends a delivery the world lost with a dead router: the robot may have had it.
+    Its packets are taken in once and, under alpha, its digest is not sent a second time."""
+    n, states = node(shield="alpha"), dict(START)
+    n.handle(poses(0, states), 0.0)
+    n.handle(tick(0), 0.0)
+    states[1] = n.awaiting[1].state.state
+    n.handle(poses(1, states), 0.0)
+    items = [encode_packet(Packet(2, 0, 1, START[2][0], START[2][1], START[2][0]))]
+    assert [k for k, _ in n.handle(inbox(0, items), 0.0)] == ["robot/1/digest"]
+    assert n.handle(inbox(0, items), 0.0) == [] and n.duplicate_inboxes == 1  # before tick 1
+    out = decoded(n.handle(tick(1), 0.0))
+    assert out[0][1].inbox == (2,)                          # the one copy, not two
+    assert n.handle(inbox(0, items), 0.0) == [] and n.duplicate_inboxes == 2  # after it
+    assert n.pending == []
+
+
 def test_realtime_joins_the_current_tick_with_the_newest_pose() -> None:
     n, states = node(realtime=True), dict(START)
     n.handle(poses(0, states), 0.0)

@@ -53,7 +53,7 @@ def test_a_tick_closed_blind_is_unknown_not_a_violation(world_node, rule, kind, 
     if relay_died:
         h.send(Alive("relay", False), at=1.0)
         back = h.send(Alive("relay", True), at=2.0)
-        assert [(m.tick, m.robots, m.reason) for m in h.of(protocol.Missed, back)] == [(1, (1, 2, 3), "lost")]
+        assert [(m.tick, m.robots, m.reason) for m in h.of(protocol.Missed, back)] == [(1, (1, 2, 3), protocol.RELAY_GONE)]
         assert [m.tick for m in h.of(protocol.Tick, back)] == [1]  # the successor resyncs on it
     started = h.delivery(1, [(i, j, 0, "lost" if relay_died else "loss", 0) for i, j in EVERY])
     assert [m.tick for m in h.of(protocol.Tick, started)] == [2]

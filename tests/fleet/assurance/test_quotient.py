@@ -184,3 +184,28 @@ def test_halts_search_states_not_classes():
 def test_cli_reports_classes(capsys):
     assert cli.main(["check", "--scenario", "2x2", "--shield", "alpha", "--completeness", "strict"]) == 0
     assert "2x2-n2: safe  states 191 (lookahead classes)  transitions 842" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("name,robots,shield,rule,limit", [("2x2", 2, "beta", "reach", None),
+                                                          ("pocket", 2, "beta", "strict", None),
+                                                          ("2x3", 3, "beta", "strict", 600)])
+def test_factored_deliveries_give_the_same_successors(name, robots, shield, rule, limit):
+    """The product over the robots of their parts per delivered subset is exactly the join per
+    link-fate combination: per class and per (outcome, stayed set) the same successor multiset,
+    multiplicity, violations and goal flag (2x3-n3: the first ``limit`` classes, BFS order)."""
+    q = Quotient(Model(suite_scenario(name, robots), CheckOptions(shield=shield, completeness=rule)))
+    key0 = q.class_of(q.m.canon(q.m.initial()))
+    seen, todo = {key0}, deque([key0])
+    while todo and (limit is None or len(seen) < limit):
+        k = todo.popleft()
+        q._factored = False
+        plain = [(sorted(pl), m, v, g) for _b, pl, m, v, g, _ in q.groups(k)]
+        q._factored = True
+        fast = [(sorted(pl), m, v, g) for _b, pl, m, v, g, _ in q.groups(k)]
+        assert fast == plain
+        for pl, *_ in fast:
+            for s in pl:
+                if s not in seen:
+                    seen.add(s)
+                    todo.append(s)
+    assert q._dmemo and len(seen) > 100  # the factored path really ran, on more than a few classes

@@ -97,3 +97,22 @@ def test_fleet_spec_writes_what_components_read(tmp_path, capsys) -> None:
     assert main(["spec", "--connect", "nope", "--prefix", "asf/x", "--out", str(out)]) == 2
     assert "--connect" in capsys.readouterr().err
 
+
+@pytest.mark.parametrize("e", [-1.0, float("inf")])
+def test_a_spec_with_a_negative_or_infinite_position_error_is_a_user_error(e: float) -> None:
+    """The TOML reader checked ``position_error``; a run spec reached the world with e = -1 and
+    raised there (found by the loader fuzz test): the shared validation now checks it."""
+    doc = json.loads(a_spec("paper-n3").to_json())
+    doc["scenario"]["e"] = e
+    with pytest.raises(UserError, match="position_error"):
+        parse_spec(json.dumps(doc), "spec")
+
+
+@pytest.mark.parametrize("bad", [[0], [1, 2, 3], 5, "ab"])
+def test_a_spec_whose_grid_origin_is_not_a_pair_is_a_user_error(bad) -> None:
+    """Found by the loader fuzz test: ``origin = [0]`` built a grid that raised IndexError in
+    the world; an origin is read like a cell, a pair of integers."""
+    doc = json.loads(a_spec("paper-n3").to_json())
+    doc["scenario"]["grid"]["origin"] = bad
+    with pytest.raises(UserError, match="bad scenario"):
+        parse_spec(json.dumps(doc), "spec")

@@ -113,7 +113,7 @@ def test_a_killed_robot_restarts_rejoins_and_every_robot_arrives(tmp_path) -> No
     assert rc == 0 and s is not None, err
     assert s["all_arrived"] and s["collisions"] == 0 and s["end"] == "arrived"
     assert s["restarts"] == {"robot-2": 1} and [f["action"] for f in s["faults"]] == ["restarted"]
-    assert [r for r, _ in s["rejoins"]] == [2] and [h[0] for h in s["halts"]] in ([2], [])
+    assert [r for r, _ in s["rejoins"]] == [2] and [h[0] for h in s["halts"]] in ([2], []), s
     assert s["culprit"] is None and s["stopped_by"] is None
 
 
