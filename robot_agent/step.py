@@ -326,6 +326,25 @@ def _advance(cfg: RobotConfig, st: RobotState, me: State, applied: Input, know: 
     return replace(new, announced=_announce(cfg, new, know))
 
 
+def _rejoin_announcement(cfg: RobotConfig, new: RobotState, news: TickNews) -> RobotState:
+    """Step 5 in the rejoin tick k_r (docs/semantics.md 3b): a rejoined robot announces its own cell.
+
+    Why: a controller that this tick's ``news`` names as rejoined starts with an empty memory, so
+    it hardly knows where the others are (before a packet of j arrives, pi_j is the virtual packet
+    at j's start cell, and :meth:`_Know.announceable` tests only the cells it holds); a planned
+    next cell would be announced blind.  Announcing the cell it stands in (cell = next) commits it
+    to no translation at k_r + 1; it plans once fresh packets are in.  Safety does not rest on
+    this: under ``reach`` every other robot holds the rejoin's virtual packet of tick k_r - 1 at
+    this cell, whose reach set at k_r + 1 already covers every neighbour; under ``strict`` no one
+    translates without this robot's packet of k_r; and its own translation at k_r + 1 still passes
+    the shield's check (docs/assurance.md, "Mutants": why ``fleet check`` has no mutant of it).
+    Every other robot's state is returned unchanged.
+    """
+    if any(j == cfg.robot_id for j, _, _ in news.rejoined):
+        return replace(new, announced=new.cell)
+    return new
+
+
 Received = Mapping[int, Packet] | Iterable[Packet | bytes]
 
 
@@ -368,9 +387,7 @@ def step(cfg: RobotConfig, state: RobotState, inbox: Received, sensed: State,
         st, event, wanted = _deadlock_avoidance(cfg, st, me, info, wanted, reason, rng)
         reason = _check(cfg, st, me, wanted, know)
     applied = Input.STAY if reason else wanted
-    new = _advance(cfg, st, me, applied, know)
-    if any(j == cfg.robot_id for j, _, _ in news.rejoined):  # 3b: a rejoined controller knows no
-        new = replace(new, announced=new.cell)                # one's cell yet: it announces its own
+    new = _rejoin_announcement(cfg, _advance(cfg, st, me, applied, know), news)
     waiting = (bool(reason) and wanted.is_translation) or (bool(new.trajectory) and not new.yielding)
     packet = Packet(sender=cfg.robot_id, tick=state.tick, seq=new.seq, cell=new.cell,
                     heading=new.heading, next_cell=new.announced, blocked=tuple(sorted(new.blocked)),

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import random
 from itertools import product
+from unittest import mock
 
 import pytest
 
@@ -29,6 +30,7 @@ from fleet.safety.ledger import Ledger
 from fleet.safety.monitor import check_tick
 from recordings import verify
 from recordings.model import load
+import robot_agent.step as step_mod
 from robot_agent.step import RobotState, step
 
 # ---------------------------------------------------------------------------------------------
@@ -270,6 +272,22 @@ def test_mutant_patches_are_undone():
     before = (s._check, s.reach_view, s.knowledge)
     check(suite_scenario("2x3", 2), CheckOptions(completeness="reach", mutant="ignore-next"))
     assert (s._check, s.reach_view, s.knowledge) == before
+
+
+@pytest.mark.parametrize("rule", ["reach", "strict"])
+def test_the_rejoin_announcement_has_no_mutant(rule):
+    """docs/assurance.md "Mutants": with ``step._rejoin_announcement`` left out (a rejoined
+    controller announces its planned next cell instead of its own, as before the rule) the halts
+    search is still safe, on a graph of its own (the patch is live): the rule is not a safety rule
+    under this model, so it has no ``--mutant``.  Should this ever find a violation, add one."""
+    sc = suite_scenario("2x2", 2)
+    opts = CheckOptions(shield="alpha", completeness=rule, halts=True)
+    real = check(sc, opts)
+    with mock.patch.object(step_mod, "_rejoin_announcement", lambda cfg, new, news: new):
+        blind = check(sc, opts)
+    assert real.exit_status == 0 and real.violation is None and real.complete
+    assert blind.exit_status == 0 and blind.violation is None and blind.complete
+    assert blind.states != real.states
 
 
 # ---------------------------------------------------------------------------------------------
