@@ -3,13 +3,18 @@
 :func:`alive_pids`, :func:`children_of` and :func:`processes_mentioning` look at ``/proc`` (no
 psutil) so a test can prove that no fleet process outlived it; :class:`Tap` is a Zenoh client on a
 run's prefix that decodes and keeps every message it hears, and can send ``NetemSet`` queries like
-``fleet netem set``.
+``fleet netem set``; :func:`wait_for_file` waits (inotify, no polling) for a file a run writes,
+such as the per-run credentials of the default usrpwd bus.
 """
 from __future__ import annotations
 
+import ctypes
+import json
 import os
+import select
 import threading
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -63,6 +68,62 @@ def processes_mentioning(text: str) -> list[int]:
         if text in cmd and is_running(int(name)):
             out.append(int(name))
     return out
+
+
+IN_CLOSE_WRITE, IN_MOVED_TO, IN_CREATE = 0x8, 0x80, 0x100
+
+
+def _inotify_watch(fd: int, libc, d: str, watched: set[str]) -> None:
+    """Watch ``d`` and every directory under it (the watch first, then the listing: whatever is
+    made after the listing is an event)."""
+    if d not in watched:
+        if libc.inotify_add_watch(fd, os.fsencode(d), IN_CREATE | IN_MOVED_TO | IN_CLOSE_WRITE) < 0:
+            return  # gone again (or not a directory): its parent's events say what happened
+        watched.add(d)
+    with os.scandir(d) as it:
+        subdirs = [e.path for e in it if e.is_dir(follow_symlinks=False)]
+    for sub in subdirs:
+        _inotify_watch(fd, libc, sub, watched)
+
+
+def json_file(path: os.PathLike) -> bool:
+    """Whether ``path`` holds a whole JSON document (not a file being written)."""
+    try:
+        with open(path, "rb") as f:
+            json.loads(f.read())
+    except (OSError, ValueError):
+        return False
+    return True
+
+
+def wait_for_file(root: os.PathLike, pattern: str, timeout: float,
+                  complete: Callable[[os.PathLike], bool] = json_file) -> os.PathLike:
+    """The first file under ``root`` matching ``pattern`` (a ``Path.glob`` pattern, e.g.
+    ``fleet-run-*/credentials/cli.json``) for which ``complete`` holds, waiting for the creations
+    and writes under ``root`` with inotify (``timeout``: a failure guard, AssertionError)."""
+    from pathlib import Path
+    libc = ctypes.CDLL(None, use_errno=True)
+    fd = libc.inotify_init1(os.O_NONBLOCK | os.O_CLOEXEC)
+    if fd < 0:
+        raise OSError(ctypes.get_errno(), "inotify_init1")
+    watched: set[str] = set()
+    deadline = time.monotonic() + timeout
+    try:
+        while True:
+            _inotify_watch(fd, libc, str(root), watched)
+            found = [f for f in sorted(Path(root).glob(pattern)) if complete(f)]
+            if found:
+                return found[0]
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([fd], [], [], left)[0]:
+                raise AssertionError(f"no {pattern} under {root} within {timeout:g} s")
+            try:
+                while os.read(fd, 1 << 16):  # drain: the next look at the tree says what changed
+                    pass
+            except BlockingIOError:
+                pass
+    finally:
+        os.close(fd)
 
 
 def _cli_guard(prefix: str) -> Guard:

@@ -68,7 +68,7 @@ SUITE_MAPS: dict[str, tuple[str, ...]] = {
     "pocket": ("....", "@.@@"),
     "ring": ("....", ".@@.", "...."),
 }
-# (start, target) cells per robot (x, y with y up); N=2 on every map, N=3 on two
+# (start, target) cells per robot (x, y with y up); N=2 on every map, N=3 on three
 SUITE_PLACEMENTS: dict[tuple[str, int], tuple[tuple[tuple[int, int], tuple[int, int]], ...]] = {
     ("2x2", 2): (((0, 0), (1, 1)), ((1, 1), (0, 0))),
     ("2x3", 2): (((0, 0), (2, 0)), ((2, 0), (0, 0))),
@@ -78,6 +78,7 @@ SUITE_PLACEMENTS: dict[tuple[str, int], tuple[tuple[tuple[int, int], tuple[int, 
     ("ring", 2): (((0, 0), (3, 2)), ((3, 2), (0, 0))),
     ("3x3-centre", 3): (((0, 0), (2, 2)), ((2, 2), (0, 0)), ((2, 0), (0, 2))),
     ("2x3", 3): (((0, 0), (2, 0)), ((2, 0), (0, 0)), ((1, 1), (1, 0))),
+    ("2x2", 3): (((0, 0), (1, 1)), ((1, 1), (0, 0)), ((1, 0), (0, 1))),  # 3 on 4 cells: a rotation
 }
 SUITE_SMALL = tuple(k for k in SUITE_PLACEMENTS)
 MUTANTS = ("no-commitment", "no-completeness", "no-widening", "ignore-next")

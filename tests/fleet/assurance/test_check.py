@@ -56,6 +56,15 @@ def test_no_violation_reachable(name, shield, rule, late, halts):
     assert r.states > 1 and r.transitions >= r.states - 1
 
 
+@pytest.mark.parametrize("rule", ["strict", "reach"])
+def test_beta_with_three_robots_on_the_2x2_map_is_safe(rule):
+    """N = 3 under beta in CI: three robots on four cells (they must rotate), every packet fate,
+    motion outcome and random branch; complete, no violation (counts in docs/assurance.md)."""
+    r = check(suite_scenario("2x2", 3), CheckOptions(shield="beta", completeness=rule))
+    assert r.complete and r.exit_status == 0 and r.violation is None
+    assert (r.states, r.depth) == {"strict": (7453, 7), "reach": (3539, 5)}[rule]
+
+
 def test_no_violation_with_late_packets():
     r = check(suite_scenario("2x3", 2), CheckOptions(shield="alpha", completeness="reach", max_late=2))
     assert r.violation is None and r.complete

@@ -15,8 +15,8 @@ A :class:`tap.Tap` on the run's prefix triggers every fault on what it observes 
 - SIGKILL of the relay between its ``Inbox`` messages and its ``Delivery`` (frozen once its
   delivery of tick u-1 is out, a robot handed a partial inbox of tick u as the relay would, then
   killed): the world counts tick u's knowledge unknown, 0 violations;
-- SIGKILL of the router on the locked-down bus (mutual TLS, the tap as ``cli``): restarted with
-  the same credentials and ACL, every robot arrives.
+- SIGKILL of the router on the locked-down bus (usrpwd, fleet run's default, and mutual TLS; the
+  tap as ``cli``): restarted with the same credentials and ACL, every robot arrives.
 No process outlives a test.
 """
 from __future__ import annotations
@@ -30,7 +30,7 @@ import subprocess
 import pytest
 import time
 
-from tap import Tap, alive_pids, children_of, fleet_argv, new_prefix, processes_mentioning
+from tap import Tap, alive_pids, children_of, fleet_argv, new_prefix, processes_mentioning, wait_for_file
 
 from fleet.runtime.pki import CertPlan, component_names, make_certs
 from fleet.wire import keys, protocol
@@ -68,22 +68,37 @@ def child(p: subprocess.Popen, needle: str) -> int:
     raise AssertionError(f"no child with {needle!r}")
 
 
-class Run:
-    """One fleet run with a tap; on exit nothing of it is left running.  ``tls``: the bus locked
-    down with the certificates of ``fleet certs`` (the tap joins as ``cli``, its token
-    ``alive/cli``); else an open bus, the tap's token ``alive/tap``."""
+BUSES = ("open", "usrpwd", "tls")
 
-    def __init__(self, tmp, *args: str, tls: bool = False) -> None:
+
+class Run:
+    """One fleet run with a tap; on exit nothing of it is left running.  ``bus``: ``open``
+    (``--open-bus``, the tap's token ``alive/tap``), or locked down with the tap as ``cli`` (its
+    token ``alive/cli``): ``usrpwd``, fleet run's default, with the per-run credentials it writes
+    under its temporary directory (in TMPDIR, which :func:`start` sets to ``tmp``), or ``tls``,
+    with the certificates of ``fleet certs``."""
+
+    def __init__(self, tmp, *args: str, bus: str = "open") -> None:
+        assert bus in BUSES, bus
         self.prefix = new_prefix("restart")
-        self.ep = f"{'tls' if tls else 'tcp'}/127.0.0.1:{free_port()}"
-        me, bus, cred = "tap", ("--open-bus",), None
-        if tls:
+        self.ep = f"{'tls' if bus == 'tls' else 'tcp'}/127.0.0.1:{free_port()}"
+        me, flags, cred = "cli", (), None
+        if bus == "open":
+            me, flags = "tap", ("--open-bus",)
+        elif bus == "tls":
             make_certs(tmp / "certs", CertPlan(("router",), component_names(3)))
-            me, bus, cred = "cli", ("--tls-dir", str(tmp / "certs")), str(tmp / "certs" / "cli.json")
-        self.p = start(tmp, self.prefix, self.ep, "--wait-for", me, *args, bus=bus)
-        self.tap = Tap(self.ep, self.prefix, credentials=cred)  # tick 0 waits for its token: it sees every tick
-        self.token = self.tap.session.liveliness().declare_token(keys.full(self.prefix, keys.alive(me)))
+            flags, cred = ("--tls-dir", str(tmp / "certs")), str(tmp / "certs" / "cli.json")
+        self.p = start(tmp, self.prefix, self.ep, "--wait-for", me, *args, bus=flags)
         self.pids: list[int] = []
+        try:
+            if bus == "usrpwd":  # the supervisor's Supervisor.log_dir: mkdtemp(prefix="fleet-run-")
+                cred = str(wait_for_file(tmp, "fleet-run-*/credentials/cli.json", GUARD_S))
+            self.tap = Tap(self.ep, self.prefix, credentials=cred)  # tick 0 waits for its token: it sees every tick
+            self.token = self.tap.session.liveliness().declare_token(keys.full(self.prefix, keys.alive(me)))
+        except BaseException:
+            self.p.kill()
+            self.p.communicate(timeout=GUARD_S)
+            raise
 
     def at_tick(self, k: int) -> None:
         assert self.tap.wait_for(lambda t: t.last_tick() >= k, GUARD_S), "the fleet never got there"
@@ -314,14 +329,16 @@ def test_a_relay_killed_between_its_inboxes_and_its_delivery_leaves_unknown_know
     assert s["culprit"] is None and "Traceback" not in err
 
 
-def test_a_killed_router_on_the_locked_down_bus_restarts_with_its_credentials(tmp_path) -> None:
-    """Mutual TLS and the run's ACL: the supervisor restarts the router with the same arguments
-    (its certificate, the ACL), every component reconnects with its own identity, all arrive."""
-    with Run(tmp_path, "--restart", "on-failure", tls=True) as run:
+@pytest.mark.parametrize("bus", ["usrpwd", "tls"])
+def test_a_killed_router_on_the_locked_down_bus_restarts_with_its_credentials(bus, tmp_path) -> None:
+    """The run's ACL, over usrpwd (fleet run's per-run dictionary) or mutual TLS: the supervisor
+    restarts the router with the same arguments (its dictionary or certificate, the ACL), every
+    component reconnects with its own identity, all arrive."""
+    with Run(tmp_path, "--restart", "on-failure", bus=bus) as run:
         run.at_tick(3)
         os.kill(child(run.p, "fleet.runtime.router"), signal.SIGKILL)
         rc, s, err = finish(run.p)
     assert rc == 0 and s is not None, err
-    assert s["bus"] == "tls" and s["all_arrived"] and s["collisions"] == 0 and s["end"] == "arrived", s
+    assert s["bus"] == bus and s["all_arrived"] and s["collisions"] == 0 and s["end"] == "arrived", s
     assert s["restarts"] == {"router": 1} and [f["action"] for f in s["faults"]] == ["restarted"], s
     assert s["culprit"] is None and "Traceback" not in err
