@@ -210,7 +210,8 @@ class RecorderNode:
         g = self.guard
         if not g.enabled:
             return []
-        msg = protocol.Rejected(keys.RECORDER, self.tick or 0, g.gate.tally(), g.gate.duplicates)
+        msg = protocol.Rejected(keys.RECORDER, self.tick or 0, g.gate.tally(), g.gate.duplicates,
+                                incarnation=g.incarnation)
         return [Write(keys.RECORDER_REJECTED, self.last_ns, self.last_ns, protocol.encode(msg))]
 
     def _request_stop(self, reason: str, now: float) -> None:

@@ -611,6 +611,7 @@ class Guard:
                  clocked: bool = False) -> None:
         self.ring, self.report_key = ring, report_key
         self.gate, self.sealer = Gate(ring, clocked=clocked), Sealer(ring, seq0)
+        self.incarnation = seq0  # random per process: the tallies of a restart are told apart by it
         self._reported: int | None = None
 
     @property
@@ -636,7 +637,7 @@ class Guard:
         if g.clocked and g.clock < 0:  # not before it knows the run's tick (it would look stale)
             return []
         g.changed, self._reported = False, tick
-        msg = protocol.Rejected(self.ring.me, tick, g.tally(), g.duplicates)
+        msg = protocol.Rejected(self.ring.me, tick, g.tally(), g.duplicates, incarnation=self.incarnation)
         return [Out(self.report_key, protocol.encode(msg))]
 
     def final_report(self, tick: int) -> list[Out]:
@@ -646,7 +647,8 @@ class Guard:
         if not (self.ring.enabled and self.report_key):
             return []
         g.changed, self._reported = False, tick
-        msg = protocol.Rejected(self.ring.me, tick, g.tally(), g.duplicates, final=True)
+        msg = protocol.Rejected(self.ring.me, tick, g.tally(), g.duplicates, final=True,
+                                incarnation=self.incarnation)
         return [Out(self.report_key, protocol.encode(msg))]
 
     def summary(self) -> dict[str, Any]:
@@ -668,8 +670,10 @@ class Tallies:
     """The newest authentication tally of each component, as one listener (the supervisor) hears
     them on ``robot/*/rejected`` and ``relay/rejected``.
 
-    A component's counts only grow within one process; a restarted one starts again from zero, so
-    when a tally follows a ``final`` one, or any count went down, or its envelope's ``seq`` is not
+    A component's counts only grow within one process; a restarted one starts again from zero.  A
+    tally names its process (``incarnation``, the random seal start of every real process): a new
+    one is a restart, the same one never is.  Without it (0: in-memory cores), when a tally
+    follows a ``final`` one, or any count went down, or its envelope's ``seq`` is not
     a little above the previous one's (a process starts its seqs at a random or clock value, a
     jump no incarnation makes between two of its reports; the nemesis found a restarted relay
     whose counts had all grown past its predecessor's), the earlier incarnation's last tally is
@@ -693,8 +697,14 @@ class Tallies:
         if seq is not None:
             self.seqs[name] = seq
         jumped = seq is not None and prev is not None and not 0 < seq - prev < self.SEQ_SPAN
-        if old is not None and (old.final or jumped or old.duplicates > msg.duplicates
-                                or any(msg.counts.get(r, 0) < n for r, n in old.counts.items())):
+        if old is None:
+            restarted = False
+        elif old.incarnation and msg.incarnation:  # a quiet process's seq may jump far: no guess
+            restarted = old.incarnation != msg.incarnation
+        else:
+            restarted = (old.final or jumped or old.duplicates > msg.duplicates
+                         or any(msg.counts.get(r, 0) < n for r, n in old.counts.items()))
+        if restarted:
             self.banked.setdefault(name, Counter()).update(old.counts)
             self.banked_dups[name] += old.duplicates
         self.newest[name] = msg

@@ -230,6 +230,7 @@ class Rejected:
     counts: dict[str, int]
     duplicates: int = 0
     final: bool = False  # the last tally of this process, put as it stops (the supervisor waits for it)
+    incarnation: int = 0  # the process's seal start (random per process): a new one is a restart; 0 unknown
 
 
 @dataclass(frozen=True)

@@ -3,6 +3,7 @@ counted and dropped (hypothesis over payloads, keys, ticks and byte flips)."""
 from __future__ import annotations
 
 import random
+from dataclasses import replace
 
 import pytest
 from hypothesis import given, settings
@@ -422,3 +423,25 @@ def test_attacker_chosen_keys_do_not_grow_the_owner_cache() -> None:
     for i in range(2000):
         owners(f"junk/{i}/x")
     assert len(auth._OWNERS) == before
+
+
+def test_tallies_tell_incarnations_by_name_not_by_a_seq_jump() -> None:
+    """A tally names its process (the seal start): a quiet relay whose seq ran far between two
+    reports is still the same process, counted once; a new name is a restart, even with counts
+    that all grew and a seq just above the last."""
+    t = auth.Tallies()
+    same = lambda counts: replace(rej("relay", counts), incarnation=77)
+    t.add(same({"replay": 1}), seq=1000)
+    t.add(same({"replay": 2}), seq=1000 + (1 << 30))   # far past SEQ_SPAN: no restart guessed
+    assert t.counts()["relay"] == {"replay": 2}
+    t.add(replace(rej("relay", {"replay": 5}), incarnation=78), seq=1000 + (1 << 30) + 1)
+    assert t.counts()["relay"] == {"replay": 7}
+
+
+def test_a_guard_names_its_incarnation_in_every_tally() -> None:
+    ring = make_keyrings(auth.HMAC, NAMES, random.Random(3).randbytes)["robot-1"]
+    g = auth.Guard(ring, seq0=12345, report_key="robot/1/rejected")
+    g.gate.count("malformed")
+    for out in (g.report(0), g.final_report(1)):
+        [(_, payload)] = out
+        assert protocol.decode(payload).incarnation == 12345
