@@ -166,11 +166,21 @@ def _resync(traj: tuple[State, ...], me: State) -> tuple[State, ...]:
     return ()
 
 
-def _wanted(cfg: RobotConfig, st: RobotState, me: State, info: Others) -> Input:
+def _aside_needed(cfg: RobotConfig, info: Others | PlanKnowledge, paths_known: bool) -> bool:
+    """Whether a yielding goal-parked robot still waits aside (docs/semantics.md 4): its goal is on
+    another robot's path T_j, or some T_j is unknown.  ``paths_known``: reach keeps every robot's
+    last known path; strict knows only this tick's packets, and a lost one is no word that the
+    way is clear.  (``fleet check`` found the yielder that took one lost packet for a clear way:
+    back towards its goal from a dead end, it and the robot it had made way for announced the
+    one cell between them for ever; docs/assurance.md, "Liveness findings".)"""
+    return cfg.target in info.paths or not paths_known
+
+
+def _wanted(cfg: RobotConfig, st: RobotState, me: State, info: Others, paths_known: bool = True) -> Input:
     """The input the robot wants before the translation check: trajectory, aside-hold or D."""
     if st.trajectory:
         return trajectory_input(st.trajectory)
-    if st.yielding and cfg.target in info.paths and st.aside_ticks < cfg.yield_hold:
+    if st.yielding and _aside_needed(cfg, info, paths_known) and st.aside_ticks < cfg.yield_hold:
         return Input.STAY
     return cfg.controller.input(me)
 
@@ -192,6 +202,11 @@ class _Know:
         """Whether a hold may count towards a possible deadlock (strict: complete inbox;
         reach: not held only by stale reach sets)."""
         return self.complete if self.view is None else reason != "stale"
+
+    @property
+    def paths_known(self) -> bool:
+        """Every other robot's path T_j is known: reach's memory, or a complete strict inbox."""
+        return self.view is not None or self.complete
 
     def announceable(self, c: Cell) -> bool:
         """Step 5 never announces another robot's (last known) cell or a blocked cell."""
@@ -224,7 +239,7 @@ def _check(cfg: RobotConfig, st: RobotState, me: State, u: Input, know: _Know) -
 
 def _announce(cfg: RobotConfig, st: RobotState, know: _Know) -> Cell:
     """Step 5's next cell: where the robot goes next if nothing changes (docs/semantics.md 3)."""
-    u = _wanted(cfg, st, st.state, know.info)
+    u = _wanted(cfg, st, st.state, know.info, know.paths_known)
     if u.is_translation:
         t = intended(st.state, u)[0]
         if cfg.grid.is_free(t) and know.announceable(t):
@@ -266,8 +281,8 @@ def _try_avoid(cfg: RobotConfig, st: RobotState, me: State, info: Others | PlanK
     return traj
 
 
-def _resync_state(cfg: RobotConfig, state: RobotState, me: State, info: Others | PlanKnowledge
-                  ) -> tuple[RobotState, str]:
+def _resync_state(cfg: RobotConfig, state: RobotState, me: State, info: Others | PlanKnowledge,
+                  paths_known: bool = True) -> tuple[RobotState, str]:
     """Step 1's bookkeeping: adopt the sensed state, release passed trajectory cells, Eq. 39's discard.
 
     A sensed state other than the predicted one means the motion did not happen and the packet of
@@ -283,7 +298,7 @@ def _resync_state(cfg: RobotConfig, state: RobotState, me: State, info: Others |
         st, event = replace(st, trajectory=()), "discard"  # Eq. 39, second case: hold
     if st.yielding and not st.trajectory:
         st = replace(st, aside_ticks=st.aside_ticks + 1)
-        if cfg.target not in info.paths or st.aside_ticks >= cfg.yield_hold:
+        if not _aside_needed(cfg, info, paths_known) or st.aside_ticks >= cfg.yield_hold:
             st = replace(st, yielding=False, aside_ticks=0)
     return st, event
 
@@ -377,8 +392,8 @@ def step(cfg: RobotConfig, state: RobotState, inbox: Received, sensed: State,
     me = sensed
     state, know, accepted, rejected = receive(cfg, state, inbox, news)
     info = know.info
-    st, event = _resync_state(cfg, state, me, info)
-    wanted = Input.STAY if event == "discard" else _wanted(cfg, st, me, info)
+    st, event = _resync_state(cfg, state, me, info, know.paths_known)
+    wanted = Input.STAY if event == "discard" else _wanted(cfg, st, me, info, know.paths_known)
     reason = _check(cfg, st, me, wanted, know)
     suspect = _deadlock_suspect(cfg, st, me, wanted, reason, know)
     informed = know.informed(reason)

@@ -19,6 +19,7 @@ regressions.
 from __future__ import annotations
 
 import random
+from dataclasses import replace
 from collections import deque
 
 import pytest
@@ -320,6 +321,28 @@ def test_algorithm3_never_runs_with_an_incomplete_inbox() -> None:
     r = step(cfg, st, inbox, st.state, Always())
     assert r.dropout
     assert r.event == "", f"adopted {r.trajectory} blocking {r.packet.blocked} (robot 3 stands on (0, 0))"
+
+
+@pytest.mark.parametrize("rule", ["strict", "reach"])
+def test_a_yielding_robot_takes_a_lost_packet_for_no_word_that_the_way_is_clear(rule: str) -> None:
+    """fleet check's liveness finding (docs/assurance.md): a goal-parked robot had stepped aside
+    and, on a tick whose strict inbox missed the robot it made way for, ended its yield (its goal
+    on no path it knew), announced its goal cell back, and both robots waited on that one cell
+    for ever.  An incomplete strict inbox now keeps it aside (until yield_hold); a complete inbox
+    whose paths leave its goal ends the yield, as before; under reach the memory keeps T_j."""
+    cfg = RobotConfig(1, (1, 2), ROOM, (2, 1), completeness=rule, patience=1, yield_hold=5)
+    st = RobotState(tick=5, cell=(2, 1), heading=0, announced=(2, 1))
+    waiting = pkt(2, 4, (1, 1), nxt=(1, 1), path=[(1, 1), (2, 1), (3, 1), (4, 1)], waiting=True)
+    r = step(cfg, st, {2: waiting} if rule == "strict" else [waiting], st.state, Always())
+    assert r.event == "yield" and r.state.yielding
+    aside = r.state.trajectory[-1]
+    st = replace(r.state, tick=6, cell=aside[0], heading=aside[1], trajectory=(), announced=aside[0])
+    lost = step(cfg, st, {} if rule == "strict" else [], st.state, Never())
+    assert lost.state.yielding and lost.applied is Input.STAY and lost.packet.next_cell == aside[0]
+    if rule == "strict":
+        clear = pkt(2, 5, (1, 1), nxt=(1, 1), path=[(1, 1), (0, 1)])
+        ended = step(cfg, st, {2: clear}, st.state, Never())
+        assert not ended.state.yielding  # a complete inbox whose paths leave the goal: home again
 
 
 def test_a_discarded_trajectory_is_regenerated_at_the_next_time_step() -> None:
