@@ -135,6 +135,7 @@ class CheckOptions:
     stop_at_violation: bool = True
     reduce: bool = True           # reach: the union age cap and dead packet fields (docs/assurance.md)
     lookahead: bool = True        # search the one-tick lookahead classes (quotient.py; not with halts)
+    factored: bool = True         # lookahead: the factored deliveries (Quotient._deliveries; same graph)
 
     @property
     def quotient(self) -> bool:

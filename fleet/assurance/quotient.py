@@ -92,7 +92,9 @@ class Quotient:
         self._goal = {i: model.cfgs[i].controller.at_goal for i in self.roster}
         self._dmemo: dict[tuple, tuple] = {}                         # sent packets -> deliveries
         self._empty = model._multiset(())                            # nothing left in flight
-        self._factored = model.opts.max_late == 0
+        # the factored deliveries (nothing late); CheckOptions(factored=False) joins every link-fate
+        # combination instead: the same successors (fleet bench check times both)
+        self._factored = model.opts.max_late == 0 and model.opts.factored
 
     # ----- classes -----
     def class_of(self, ckey: int) -> int:

@@ -1,4 +1,4 @@
-"""Helpers shared by ``fleet bench synthesis`` and ``fleet bench fleet``: benchmark maps, peak memory.
+"""Helpers shared by the ``fleet bench`` benchmarks: benchmark maps, peak memory, the machine line.
 
 The MAPF benchmark maps ship with the package, in ``fleet/mission/mapf/`` (:data:`DEFAULT_MAPS_DIR`, see its
 README.md for their origin); ``--maps-dir`` points the benchmarks at another directory of them.
@@ -6,6 +6,7 @@ README.md for their origin); ``--maps-dir`` points the benchmarks at another dir
 from __future__ import annotations
 
 import os
+import platform
 import resource
 from pathlib import Path
 
@@ -70,3 +71,13 @@ def reset_peak() -> bool:
         return True
     except OSError:  # pragma: no cover - not Linux or not permitted
         return False
+
+
+def machine() -> str:
+    cpu = platform.processor() or "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return f"{os.cpu_count()} CPUs (nproc), {cpu}, Python {platform.python_version()}, {platform.system()}"

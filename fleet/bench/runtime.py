@@ -25,14 +25,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import sys
 import time
 from pathlib import Path
 
-from fleet.bench.common import maps_dir
+from fleet.bench.common import machine, maps_dir
 from fleet.runtime.launch import new_prefix, run_fleet
 from fleet.wire import protocol
 from fleet.wire.auth import SCHEMES
@@ -166,16 +164,6 @@ def _median(rows: list[dict]) -> dict:
     out["all_arrived"] = all(r["all_arrived"] for r in rows)
     out["collisions"] = sum(r["collisions"] for r in rows)
     return out
-
-
-def machine() -> str:
-    cpu = platform.processor() or "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"{os.cpu_count()} CPUs (nproc), {cpu}, Python {platform.python_version()}, {platform.system()}"
 
 
 def table(rows: list[dict]) -> str:
