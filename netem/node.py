@@ -361,7 +361,7 @@ class RelayNode:
         """Tick k's fates (:func:`netem.loss.fan_out`, as in ``fleet sim``): one final Inbox per
         receiver with every copy due at k + 1 (earlier ticks' late copies first), then Delivery(k).
         A robot halted in Tick(k) sends nothing (``halted``); one the world excused and that sent
-        nothing gets the reason the world gave (``withheld``, or ``lost`` after a restart)."""
+        nothing gets the reason the world gave (``withheld``, or ``relay gone`` after a restart)."""
         out = self._boundary(k)
         halted, excused = self.halted_at.get(k, frozenset()), self.excused.get(k, {})
         sent = {i: p for i, p in got.items() if i not in halted}

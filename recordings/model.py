@@ -279,6 +279,9 @@ def _index(rec: Recording, topic: str, data: bytes) -> None:
     elif isinstance(msg, protocol.Tick):
         rec.tick_messages.setdefault(msg.tick, msg)
     elif isinstance(msg, protocol.Delivery):
+        if msg.tick in rec.deliveries:  # the first one counts, as for the world: a relay that outlived
+            _count(rec.duplicates, topic)  # its router re-sends it, a restarted one closes it again
+            return
         rows = rec.deliveries.setdefault(msg.tick, [])
         for r in msg.links:
             row = _delivery_row(r)

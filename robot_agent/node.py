@@ -200,7 +200,8 @@ class RobotNode:
             self._log_rejections(now, force=True)
             self.bad.flush(now, force=True)
             self._say(INFO, f"robot {self.me}: stopped at tick {self.next_tick} ({self.rejected} "
-                            f"packets rejected, {self.withheld} withheld)")
+                            f"packets rejected, {self.withheld} withheld, "
+                            f"{self.duplicate_inboxes} inboxes sent again)")
             return []
         if self.phase is RobotPhase.STOPPED:
             return []

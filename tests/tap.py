@@ -80,8 +80,12 @@ def _inotify_watch(fd: int, libc, d: str, watched: set[str]) -> None:
         if libc.inotify_add_watch(fd, os.fsencode(d), IN_CREATE | IN_MOVED_TO | IN_CLOSE_WRITE) < 0:
             return  # gone again (or not a directory): its parent's events say what happened
         watched.add(d)
-    with os.scandir(d) as it:
-        subdirs = [e.path for e in it if e.is_dir(follow_symlinks=False)]
+    try:
+        with os.scandir(d) as it:
+            subdirs = [e.path for e in it if e.is_dir(follow_symlinks=False)]
+    except (FileNotFoundError, NotADirectoryError):
+        watched.discard(d)  # removed meanwhile: its parent's events say what happened
+        return
     for sub in subdirs:
         _inotify_watch(fd, libc, sub, watched)
 

@@ -38,7 +38,7 @@ import hashlib
 from collections import Counter
 from hmac import compare_digest as _same
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple
 
 import msgpack
@@ -671,8 +671,9 @@ class Tallies:
     them on ``robot/*/rejected`` and ``relay/rejected``.
 
     A component's counts only grow within one process; a restarted one starts again from zero.  A
-    tally names its process (``incarnation``, the random seal start of every real process): a new
-    one is a restart, the same one never is.  Without it (0: in-memory cores), when a tally
+    tally names its process (``incarnation``, its seal start: random in every real process): a new
+    one is a restart, the same one never is (and its counts are kept at their maximum).  Without
+    it (0: an in-memory core before its first restart), when a tally
     follows a ``final`` one, or any count went down, or its envelope's ``seq`` is not
     a little above the previous one's (a process starts its seqs at a random or clock value, a
     jump no incarnation makes between two of its reports; the nemesis found a restarted relay
@@ -701,6 +702,10 @@ class Tallies:
             restarted = False
         elif old.incarnation and msg.incarnation:  # a quiet process's seq may jump far: no guess
             restarted = old.incarnation != msg.incarnation
+            if not restarted:  # one process's counts only grow: a lower one is out of order
+                msg = replace(msg, counts={r: max(n, old.counts.get(r, 0)) for r, n in
+                                           {**old.counts, **msg.counts}.items()},
+                              duplicates=max(msg.duplicates, old.duplicates))
         else:
             restarted = (old.final or jumped or old.duplicates > msg.duplicates
                          or any(msg.counts.get(r, 0) < n for r, n in old.counts.items()))

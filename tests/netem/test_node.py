@@ -257,7 +257,7 @@ def missed(k: int, reason: str = protocol.RELAY_GONE) -> Received:
 
 
 def test_a_delivery_the_world_lost_is_sent_again_and_only_the_last_one() -> None:
-    """A router that died with Delivery(k) in flight: the world says Missed(k, "lost") when the
+    """A router that died with Delivery(k) in flight: the world says Missed(k, RELAY_GONE) when the
     relay is back on the bus. A relay that did not restart holds tick k: the same inboxes and the
     same Delivery again (a restarted one has nothing and delivers tick k blind, as before)."""
     node = RelayNode(ROSTER, LossNetwork(3, LinkSpec(0.3, None, 0.0, 0.0, 0.0)), False)

@@ -234,6 +234,29 @@ def test_strict_a_tampered_delivery_before_a_translation_is_an_incomplete_inbox(
     assert r.rc == 3 and INCOMPLETE in r.json()["kinds"]
 
 
+@pytest.mark.parametrize("second", ["same", "blind"])
+def test_a_delivery_recorded_twice_counts_once(second, strict_rec, tmp_path):
+    """A relay that outlived its router re-sends a delivery the world lost (Missed RELAY_GONE), and
+    a restarted one may close a tick its predecessor closed: the recorder may hold two Delivery
+    messages of one tick.  The first counts (as for the world), the second is a duplicate:
+    no copy is counted twice and no translation after it becomes an incomplete inbox."""
+    rec = load(strict_rec)
+    k, _i, _c, _j = _strict_target(rec)
+    c = scan(strict_rec)
+    n = next(x for x, m in enumerate(c.messages)
+             if m.topic == keys.DELIVERY and protocol.decode(m.data).tick == k - 1)
+    first = protocol.decode(c.messages[n].data)
+    copy = first if second == "same" else dataclasses.replace(
+        first, links=tuple((r[0], r[1], 0, protocol.RELAY_GONE, 0) for r in first.links))
+    c.messages.insert(n + 1, dataclasses.replace(c.messages[n], data=protocol.encode(copy)))
+    out = tmp_path / f"twice-{second}.mcap"
+    write_contents(c, out)
+    twice = load(out)
+    assert twice.deliveries[k - 1] == rec.deliveries[k - 1]
+    assert twice.duplicates.get(keys.DELIVERY) == 1
+    assert verify(twice).ok and verify(twice).findings == verify(rec).findings
+
+
 # --- either rule: tampered announcements ----------------------------------------------------
 
 def _entered_announced_target(rec):

@@ -295,8 +295,9 @@ def test_the_rejoin_announcement_has_no_mutant(rule):
     with mock.patch.object(step_mod, "_rejoin_announcement", lambda cfg, new, news: new):
         blind = check(sc, opts)
     assert real.exit_status == 0 and real.violation is None and real.complete
-    assert blind.exit_status == 0 and blind.violation is None and blind.complete
-    assert blind.states != real.states
+    assert blind.exit_status == 0 and blind.violation is None and blind.complete, \
+        "without the rule a violation is reachable: it is a safety rule now, give it a --mutant"
+    assert blind.states != real.states, "the patch did not take effect"
 
 
 # ---------------------------------------------------------------------------------------------

@@ -445,3 +445,12 @@ def test_a_guard_names_its_incarnation_in_every_tally() -> None:
     for out in (g.report(0), g.final_report(1)):
         [(_, payload)] = out
         assert protocol.decode(payload).incarnation == 12345
+
+
+def test_one_process_tally_never_goes_down() -> None:
+    """Within one incarnation counts only grow: a lower tally (out of order) keeps the maximum."""
+    t = auth.Tallies()
+    same = lambda counts, dups=0: replace(rej("relay", counts, dups), incarnation=5)
+    t.add(same({"replay": 4, "bad-mac": 1}, 2))
+    t.add(same({"replay": 3, "stale": 1}, 1))
+    assert t.counts()["relay"] == {"bad-mac": 1, "replay": 4, "stale": 1} and t.duplicates()["relay"] == 2
