@@ -381,9 +381,9 @@ class WorldNode:
                 self._recorder_back()
             j = component_robot(ev.name)
             if (j in self.lost or j in self.halted) and self.last_tick is not None and not self.end:
-                # a controller back on the bus (a restarted router): the tick in progress, so it
-                # sees itself halted (now or at the next tick) and asks to rejoin
-                self._extra.append(Out(keys.TICK, self.last_tick))
+                # a controller back on the bus (restarted, or a restarted router): the tick in
+                # progress, so it sees itself halted (now or at the next tick) and asks to rejoin
+                self._extra += self._tick_in_progress()
             return
         self.alive.discard(ev.name)
         started = self.phase is not WorldPhase.WAITING_FOR_COMPONENTS
@@ -396,6 +396,16 @@ class WorldNode:
             self.recorder_gone = now  # not fatal: the run goes on (docs/reliability.md)
         elif ev.name in self.required and ev.name != keys.RECORDER and ev.name not in self.gone:
             self.gone[ev.name] = now  # a stop message may be just behind it
+
+    def _tick_in_progress(self) -> list[Out]:
+        """``Tick(k)`` again and, once tick k was executed, the ``Poses(k+1)`` that followed it:
+        a controller that subscribed after they went out asks to rejoin on that Tick, is rejoined
+        at k + 1 and steps k + 1 from its pose in ``Poses(k+1)``; without it, it would wait for a
+        pose that never comes until H missed commands halt it again (docs/semantics.md 3b)."""
+        out = [Out(keys.TICK, self.last_tick)]
+        if self.last_poses is not None and self.last_poses[0] > self.last_tick_k:
+            out.append(Out(keys.POSES, self.last_poses[1]))
+        return out
 
     def _on(self, ev: Received, now: float) -> None:
         """Record what one message says."""
@@ -644,7 +654,7 @@ class WorldNode:
     def _await_components(self, now: float) -> list[Out] | None:
         if all(c in self.alive for c in self.required):
             poses = self.world.poses()
-            out = [Out(keys.POSES, protocol.encode(self._poses_msg(0, poses, self.states)))]
+            out = [self._poses_out(0, poses, self.states)]
             self.t0 = self.t_tick = now
             return out + self._start_tick(now)
         if self._is_halted(now):
@@ -699,7 +709,7 @@ class WorldNode:
         self._apply_news(k)
         halted = tuple(sorted(self.halted.items()))
         rejoined = tuple((j, kr, c[0], c[1]) for j, kr, c in self.rejoined.get(k, ()))
-        self.last_tick = protocol.encode(protocol.Tick(k, self.sim_time, halted, rejoined))
+        self.last_tick, self.last_tick_k = protocol.encode(protocol.Tick(k, self.sim_time, halted, rejoined)), k
         return self._install_tick_period(k) + [Out(keys.TICK, self.last_tick)]
 
     def _on_tick_period(self, msg: protocol.TickPeriod, now: float) -> None:
@@ -764,6 +774,11 @@ class WorldNode:
                       cells[i][0][0], cells[i][0][1], cells[i][1]) for i in self.roster)
         return protocol.Poses(k, rows, self.sim_time)
 
+    def _poses_out(self, k: int, poses: dict, cells: dict[int, State]) -> Out:
+        """``Poses(k)``, kept as the newest (a controller back on the bus gets it again)."""
+        self.last_poses = (k, protocol.encode(self._poses_msg(k, poses, cells)))
+        return Out(keys.POSES, self.last_poses[1])
+
     def _execute(self, k: int) -> list[Out]:
         """Run tick k's commands in the world; publish the end poses, the violations, the status."""
         cmds, decs = self.cmds.get(k, {}), self.decisions.get(k, {})
@@ -776,7 +791,7 @@ class WorldNode:
         self.sim_time = report.sim_time_s
         before = {i: s[0] for i, s in self.states.items()}
         after_states = sensed_states(self.sc, report)
-        out.append(Out(keys.POSES, protocol.encode(self._poses_msg(k + 1, report.poses, after_states))))
+        out.append(self._poses_out(k + 1, report.poses, after_states))
         after = {i: s[0] for i, s in after_states.items()}
         last = self._last_decisions(k)  # each robot's latest step before tick k
         # a controller rejoined in tick k starts afresh: its predecessor's announcement binds no one (3b)
@@ -843,6 +858,8 @@ class WorldNode:
         self.refusals = Rejections("world", self._say)  # commands refused, per reason
         self.parked_since: float | None = None   # since when only halted robots are not home
         self.last_tick: bytes | None = None      # the last Tick out: a restarted relay resyncs
+        self.last_tick_k = -1                    # its tick
+        self.last_poses: tuple[int, bytes] | None = None  # the last Poses out (tick, payload)
         self.recorder_gone: float | None = None  # when the recorder's token vanished
         self._extra: list[Out] = []              # what an event decided outside a phase step
 

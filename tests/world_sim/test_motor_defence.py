@@ -20,7 +20,9 @@ from hypothesis import given, settings, strategies as st
 from fleet.wire import keys, protocol
 from netem.loss import LinkSpec, LossNetwork
 from netem.node import RelayNode, Source as RelaySource
+from fleet.mission.configs import robot_configs
 from robot_agent.abstraction import Input
+from robot_agent.node import Received as RobotReceived, RobotNode, Source as RobotSource
 from robot_agent.packet import Packet, encode_packet
 from world_sim.node import Alive, Received, Shutdown, Source, Wake
 
@@ -168,6 +170,46 @@ def test_a_rejoin_is_named_in_the_tick_and_commands_run_from_the_next_one(world_
     out = h.decide(3, {2: Input.FWD})
     assert cells(h.of(protocol.Poses, out)[0])[2] == (1, 7)  # k_r + 1: executed
     assert h.node.result.violations == []
+
+
+def test_a_controller_back_after_the_poses_went_out_gets_them_again_and_steps_its_rejoin_tick(world_node) -> None:
+    """A restarted controller that subscribed after tick 1 was executed (``Poses(2)`` out, ``Tick(2)``
+    not yet) asks to rejoin on the ``Tick(1)`` its token's return brings and is rejoined at 2.  It
+    steps tick 2 only from its pose in ``Poses(2)``, so that comes again with the Tick; without
+    it the robot waited for a pose that never came, missed 3 commands and was halted again."""
+    h = world_node("paper-n3", command_timeout=2.0, halt_after=3)
+    h.go_live()
+    h.decide(0, robots=(1, 3))
+    h.send(Alive("robot-2", False))  # the controller is killed
+    deliver(h, 0, silent=(2,))
+    h.decide(1, robots=(1, 3))  # tick 1 executed: Poses(2) went out, to subscribers before the new one
+    spec = h.sc.robots[h.sc.roster.index(2)]
+    robot = RobotNode(robot_configs(h.sc, "beta", "reach")[2], (spec.start, spec.heading), 0, False,
+                      seq0=1 << 20, rejoin=99)
+    src = {keys.TICK: RobotSource.TICK, keys.POSES: RobotSource.POSES}
+
+    def to_robot(outs) -> list:
+        return [o for k, b in outs if k in src for o in robot.handle(RobotReceived(src[k], b), h.now)]
+
+    back = h.node.handle(Alive("robot-2", True), h.now)  # its subscriptions, then its token
+    [(key, request)] = to_robot(back)
+    assert protocol.decode(request) == protocol.Rejoin(2, 99)
+    h.send(Received(Source.REJOIN, request, key))
+    tick2 = h.node.handle(Received(Source.PACKET, encode_packet(h.packet(1, 1, cell=h.node.states[1][0])),
+                                   "robot/1/packet"), h.now)
+    tick2 += h.node.handle(Received(Source.PACKET, encode_packet(h.packet(3, 1, cell=h.node.states[3][0])),
+                                    "robot/3/packet"), h.now)
+    rows = [(i, j, 0 if i == 2 else 1, "halted" if i == 2 else "", 0) for i in (1, 2, 3) for j in (1, 2, 3) if i != j]
+    tick2 += h.node.handle(Received(Source.DELIVERY, protocol.encode(protocol.Delivery(1, tuple(rows))), ""), h.now)
+    assert [protocol.decode(b).rejoined for k, b in tick2 if k == keys.TICK] == [((2, 2, 1, 6),)]
+    out = dict(to_robot(tick2))  # tick k_r = 2: it steps at once, from the pose it got again
+    assert robot.fresh_at == 2 and "robot/2/cmd" in out, f"stuck in tick 2 {robot.phase}, sensed {robot.sensed}"
+    assert protocol.decode(out["robot/2/cmd"]).tick == 2
+    assert [(k, protocol.decode(b).tick) for k, b in back] == [(keys.TICK, 1), (keys.POSES, 2)]
+    for k in ("robot/2/decision", "robot/2/cmd"):
+        h.send(Received(Source.DECISION if k.endswith("decision") else Source.COMMAND, out[k], k))
+    h.decide(2, robots=(1, 3))  # executed without waiting for a deadline: no command missed
+    assert h.node.k == 3 and h.node.misses[2] == 0 and h.node.halts == [(2, 1, "liveliness token gone")]
 
 
 def test_the_run_ends_when_only_halted_robots_are_not_home(world_node) -> None:
