@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from fleet.wire import keys
+from fleet.wire import keys, protocol
 from fleet.mission.scenario import load_scenario
 from fleet.runtime.sim import FleetSim
 from netem.loss import LossNetwork, bernoulli
@@ -51,8 +51,13 @@ def test_a_live_recording_holds_every_wire_message(live_recording, n4_beta, flee
     live, sim = scan(live_recording), scan(n4_beta)
     assert live.complete and live.chunks >= len(load(n4_beta).ticks)  # at least one chunk per tick
     raw = [(m.topic, m.data) for m in live.messages if not m.topic.startswith("foxglove/")]
-    assert raw[:-1] == [(m.topic, m.data) for m in sim.messages if not m.topic.startswith("foxglove/")]
-    assert raw[-1][0] == keys.CONTROL
+    # the replay's messages in their order; a stop (the recorded run's own, replayed, and the
+    # test's, from another session) may overtake the last ones in flight, which the recorder
+    # still writes as it drains: none is lost
+    want = [(m.topic, m.data) for m in sim.messages if not m.topic.startswith("foxglove/")]
+    assert [x for x in raw if x[0] != keys.CONTROL] == [x for x in want if x[0] != keys.CONTROL]
+    stop = (keys.CONTROL, protocol.encode(protocol.Control("stop")))
+    assert [x for x in raw if x[0] == keys.CONTROL] == [x for x in want if x[0] == keys.CONTROL] + [stop]
     times = [m.log_time for m in live.messages]
     assert times == sorted(times) and times[0] > 1e18  # receive times, ns since the epoch
     rec = load(live_recording)
