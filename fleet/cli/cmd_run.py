@@ -48,7 +48,8 @@ READY_TIMEOUT_S = 30.0
 FOXGLOVE_ADDRESS = "127.0.0.1:8765"
 RECORD_LAG = 2  # --record-lag: the smallest the recorder's acknowledgements allow
 STOP_WAIT_S = 1.0  # after Ctrl-C: how long the world may take to report its partial summary
-FINAL_WAIT_S = 2.0  # after the stop: how long the last tallies of the stopped robots may take to arrive
+FINAL_WAIT_S = 5.0  # after the stop: how long the last tallies of the cleanly stopped robots and relay
+                    # may take to arrive (each put it before it exited: on a loaded machine 2 s was short)
 RUN_FILE_ENV = "FLEET_RUN_FILE"
 
 

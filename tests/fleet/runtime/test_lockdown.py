@@ -82,7 +82,9 @@ class Heard:
         self.cond = threading.Condition()
         self.subs = [session.declare_subscriber(router.key("**"), lambda s: self._add(self.keys, s)),
                      session.liveliness().declare_subscriber(router.key("alive/*"),
-                                                             lambda s: self._add(self.tokens, s))]
+                                                             lambda s: self._add(self.tokens, s),
+                                                             history=True)]  # tokens declared before
+        # this subscription reached the router are heard too (a race CI lost once)
 
     def _add(self, into: list[str], sample: zenoh.Sample) -> None:
         with self.cond:
@@ -150,7 +152,7 @@ def test_a_robot_cannot_declare_another_components_liveliness_token(router: Lock
         tokens = [robot.liveliness().declare_token(router.key(keys.alive(n))) for n in ("robot-2", "relay")]
         tokens.append(robot.liveliness().declare_token(router.key(keys.alive("robot-1"))))
         assert heard.wait(lambda h: router.key("alive/robot-1") in h.tokens)
-        assert heard.tokens == [router.key("alive/robot-1")]
+        assert set(heard.tokens) == {router.key("alive/robot-1")}  # no forged one (history may repeat it)
         for t in tokens:
             t.undeclare()
     finally:
