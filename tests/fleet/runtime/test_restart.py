@@ -147,7 +147,11 @@ def test_without_restart_a_killed_robot_is_halted_and_the_others_go_on(tmp_path)
     assert [(f["component"], f["action"]) for f in s["faults"]] == [("robot-2", "halted")]
     assert "robot-2" in err and "signal 9" in err and "Traceback" not in err
     others = [a for i, a in zip((1, 2, 3), s["arrived"]) if i != 2]
-    assert s["end"] == "others arrived" and all(others)  # paper-n3 leaves them a way round
+    last = max((p.tick for p in run.tap.of(Packet) if p.sender == 2), default=None)
+    frozen = (s["halted"]["2"] - 1 - last) if last is not None else None  # its frozen age (3b)
+    assert s["end"] == "others arrived" and all(others), (  # paper-n3 leaves them a way round
+        f"robot 2 halted at {s['halted']['2']}, last packet of tick {last} (frozen age {frozen}): "
+        + json.dumps({k: s.get(k) for k in ("arrived", "end", "ticks", "halts", "deadlock", "stalled")}))
 
 
 def test_a_frozen_robot_is_halted_within_h_ticks_and_rejoins_when_it_thaws(tmp_path) -> None:
