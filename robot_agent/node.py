@@ -120,9 +120,9 @@ class RobotNode:
         self.phase = RobotPhase.WAITING_FOR_TICK
         self.state = RobotState.initial(*start)
         self.sensed: dict[int, State] = {}       # tick -> my pose the world reported
-        self.finals: set[int] = set()            # ticks whose final inbox came (lock-step)
         self.duplicate_inboxes = 0               # final inboxes of a tick already taken in
-        self.last_final = -1                     # lock-step: the newest final inbox's tick
+        self.last_final = -1                     # lock-step: the newest final inbox's tick (they come
+                                                 # in tick order: tick k may start once it is k-1)
         self.pending: list[Packet | bytes] = []  # delivered since the last step
         self.news: dict[int, TickNews] = {}      # tick -> its halted/rejoined robots
         self.latest_tick = -1                    # the newest Tick the world started
@@ -283,10 +283,7 @@ class RobotNode:
                 return []
             self.last_final = msg.tick
         self.pending.extend(self._open_packets(msg.packets))
-        if not msg.final:
-            return []
-        self.finals.add(msg.tick)
-        if self.cfg.shield != ALPHA or self.realtime:
+        if not msg.final or self.cfg.shield != ALPHA or self.realtime:
             return []
         d = state_digest(self.state, self.pending, msg.tick + 1, self._decode_packet)
         return [Out(self.k_digest, protocol.encode(protocol.Digest(msg.tick + 1, self.me, d)))]
@@ -342,7 +339,7 @@ class RobotNode:
             sensed = self.sensed.get(k) or self.sensed.get(max(self.sensed, default=-1))
             return None if sensed is None else (k, sensed)
         sensed = self.sensed.get(k)
-        if sensed is None or (k > 0 and k - 1 not in self.finals and k != self.fresh_at):
+        if sensed is None or (k > 0 and self.last_final < k - 1 and k != self.fresh_at):
             return None
         return k, sensed
 
@@ -350,7 +347,6 @@ class RobotNode:
         """Steps 1-4: run :func:`step` on everything delivered; send Decision and Command."""
         items, packets = decode_items(self.pending, self._decode_packet)
         self.pending = []
-        self.finals.discard(k - 1)
         # skipped ticks (realtime): no packet of tick k-1 went out, so nothing is announced for k
         st = self.state if self.state.tick == k else replace(self.state, tick=k, announced=None)
         if k == self.fresh_at:  # section 3b: a new controller, an empty memory, in its cell

@@ -39,6 +39,15 @@ def first_two_ticks(h) -> None:
         h.send_packet(p)
 
 
+def robot_1_aims_at_enter_without_news_of_3(h, k: int) -> None:
+    """Tick k's packets (robot 1 announces ENTER, robot 3 claims NEAR) and their delivery, with
+    robot 3's copy to robot 1 lost: at tick k+1 robot 1 knows nothing new of robot 3."""
+    for p in (h.packet(1, k, next_cell=ENTER), h.packet(2, k), h.packet(3, k, cell=NEAR)):
+        h.send_packet(p)
+    h.delivery(k, [(i, j, 0 if (i, j) == (3, 1) else 1, "loss" if (i, j) == (3, 1) else "", 0)
+                   for i, j in EVERY])
+
+
 @pytest.mark.parametrize("rule, kind", [("reach", "entered a cell in another robot's reach set"),
                                         ("strict", "translation with an incomplete inbox")])
 @pytest.mark.parametrize("relay_died", [False, True], ids=["relay-stayed", "relay-died"])
@@ -77,10 +86,7 @@ def test_strict_judges_in_full_again_one_tick_after_the_blind_one(world_node) ->
     h.send(Alive("relay", True), at=2.0)
     h.delivery(1, [(i, j, 0, "lost", 0) for i, j in EVERY])
     h.decide(2, {}, {1: ENTER})
-    for p in (h.packet(1, 2, next_cell=ENTER), h.packet(2, 2), h.packet(3, 2, cell=NEAR)):
-        h.send_packet(p)
-    h.delivery(2, [(i, j, 0 if (i, j) == (3, 1) else 1, "loss" if (i, j) == (3, 1) else "", 0)
-                   for i, j in EVERY])
+    robot_1_aims_at_enter_without_news_of_3(h, 2)
     h.decide(3, {1: Input.FWD})
     assert [v.kind for v in h.node.result.violations] == ["translation with an incomplete inbox"]
     assert h.node.unknown.skip(3, 1) == frozenset() and h.node.unknown.not_checkable == 0
@@ -103,10 +109,7 @@ def test_late_copies_a_vanished_relay_promised_are_not_assumed(world_node) -> No
     assert h.of(protocol.Missed, back) == [] and node.unknown.ticks == []  # tick 0 was delivered
     assert 2 not in node.arrivals and node.unknown.unsure == {1: {3: 0}}
     h.decide(1, {}, {1: ENTER})
-    for p in (h.packet(1, 1, next_cell=ENTER), h.packet(2, 1), h.packet(3, 1, cell=NEAR)):
-        h.send_packet(p)
-    h.delivery(1, [(i, j, 0 if (i, j) == (3, 1) else 1, "loss" if (i, j) == (3, 1) else "", 0)
-                   for i, j in EVERY])
+    robot_1_aims_at_enter_without_news_of_3(h, 1)
     h.decide(2, {1: Input.FWD})
     assert node.ledger.mem[1][3].tick == -1  # the start's virtual packet: the promise is not counted
     assert node.result.violations == [] and node.unknown.not_checkable == 1
