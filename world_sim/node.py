@@ -45,6 +45,7 @@ from robot_agent.step import ALPHA, BETA
 from world_sim.model import World, WorldTickReport
 
 CMD_FRACTION = 0.5  # realtime: commands must arrive within this fraction of a tick
+COMMAND_TIMEOUT_S = 2.0  # lock-step: a frozen robot costs H ticks of this long, then is halted
 GONE_GRACE_S = 0.5  # a vanished component aborts the run unless a stop message follows this soon
 
 
@@ -184,6 +185,8 @@ class WorldNode:
         self.k = 0                        # the tick being started or collected (then the next one)
         self.t0: float | None = None      # the run's start (tick 0's from then on), for wall_s
         self.t_tick = 0.0                 # when tick k (or the last one) started
+        self.t_executed = 0.0             # lock-step: when tick k - 1 was executed (its Poses out)
+        self.excused_tick = -1            # lock-step: the last tick whose silent robots were excused
         self.last_progress = 0.0          # the last message, or the start of the current wait
         self._init_bookkeeping()
         self._init_result(seed)
@@ -287,14 +290,51 @@ class WorldNode:
         return stall if due is None else min(due, stall)
 
     def _wait_deadline(self) -> float | None:
-        """Lock-step: the command deadline, or the end of the wait for halted robots to rejoin."""
+        """Lock-step: the command deadline; waiting for a delivery, the deadline of the robots that
+        fell silent after their command (:meth:`_excuse_silent`), the end of the wait for halted
+        robots to rejoin, or of a vanished recorder's comeback (the earliest)."""
         if self.phase is WorldPhase.COLLECTING_COMMANDS and self.clock.command_timeout is not None:
             return self.t_tick + self.clock.command_timeout
-        if self.phase is WorldPhase.WAITING_FOR_DELIVERY and self.parked_since is not None:
-            return self.parked_since + self.clock.rejoin_wait
-        if self.phase is WorldPhase.WAITING_FOR_DELIVERY and self.recorder_gone is not None:
-            return self.recorder_gone + self.clock.comeback_s
-        return None
+        if self.phase is not WorldPhase.WAITING_FOR_DELIVERY:
+            return None
+        due = []
+        if self.clock.command_timeout is not None and self._silent_wait():
+            due.append(self.t_executed + self.clock.command_timeout)
+        if self.parked_since is not None:
+            due.append(self.parked_since + self.clock.rejoin_wait)
+        if self.recorder_gone is not None:
+            due.append(self.recorder_gone + self.clock.comeback_s)
+        return min(due, default=None)
+
+    def _silent_wait(self) -> bool:
+        """Whether the delivery wait may be waiting on a silent robot: tick k - 1's delivery is
+        not in and its robots are not excused yet, or (shield alpha) a digest is missing."""
+        return (self.k - 1 not in self.delivered and self.excused_tick != self.k - 1) \
+            or not self._have_digests(self.k)
+
+    def _silent_late(self, now: float) -> bool:
+        """Lock-step: ``command_timeout`` has passed since tick k - 1 was executed."""
+        timeout = self.clock.command_timeout
+        return not self.realtime and timeout is not None and now >= self.t_executed + timeout
+
+    def _excuse_silent(self, now: float) -> list[Out] | None:
+        """A controller that froze after sending its command (SIGSTOP, a hang) sends no packet
+        and no digest, though its token stays: ``command_timeout`` after tick k - 1 was executed,
+        the relay is told to go on without the packets not seen (``Missed``; a robot that withheld
+        is excused harmlessly, as the relay keeps what it got), so the other robots take it as a
+        lost packet, and the missed commands that follow halt it after H ticks (docs/semantics.md
+        3b).  Without this a robot frozen between its command and its packet stalled the whole
+        lock-step run until the stall timeout (``fleet sim --freeze``'s ``after_command`` found it)."""
+        k = self.k - 1
+        if k in self.delivered or self.excused_tick == k or not self._silent_late(now):
+            return None
+        self.excused_tick = k
+        silent = tuple(i for i in self.expected() if (i, k) not in self.packets and i not in self.malformed)
+        if not silent:
+            return []
+        self._say(INFO, f"world: tick {k}: no packet from robot(s) {', '.join(map(str, silent))} "
+                        f"{self.clock.command_timeout:g} s after the tick: the relay goes on without them")
+        return [Out(keys.MISSED, protocol.encode(protocol.Missed(k, silent)))]
 
     # -- events -------------------------------------------------------------------------------
     def handle(self, event: Event, now: float) -> list[Out]:
@@ -629,8 +669,12 @@ class WorldNode:
         if phase is WorldPhase.COLLECTING_COMMANDS:
             return self._await_commands(now)
         if phase is WorldPhase.WAITING_FOR_DELIVERY:
-            if self.k - 1 in self.delivered and self._have_digests(self.k) and not self.paused:
+            digests = self._have_digests(self.k) or self._silent_late(now)  # a frozen robot sends none
+            if self.k - 1 in self.delivered and digests and not self.paused:
                 return self._next_tick(now)
+            excused = self._excuse_silent(now)
+            if excused is not None:
+                return excused
             if self.paused:
                 self.last_progress = now  # a paused run is not stalled
             return self._halt_or_stall(now)
@@ -735,6 +779,7 @@ class WorldNode:
     def _end_tick(self, now: float) -> list[Out]:
         """Execute tick k; then the run ends, or the next tick is awaited."""
         self.latency.append(now - self.t_tick)
+        self.t_executed = now
         out = self._execute(self.k)
         self.k += 1
         k = self.result.ticks = self.k
@@ -760,7 +805,10 @@ class WorldNode:
         """``fleet sim``'s rule: under deterministic settings a repeated joint state is a deadlock."""
         if not (self.det and k > 0) or self.halts or self.clock.scheduled_faults:  # as fleet sim: none with halts
             return False
-        joint = tuple(self.digests[k][i] for i in self.roster)
+        got = self.digests.get(k, {})
+        if any(i not in got for i in self.roster):  # a frozen robot sent none: no evidence
+            return False
+        joint = tuple(got[i] for i in self.roster)
         if joint in self.seen:
             self.result.cycle = self.result.deadlock = True
             self.end = "deadlock"

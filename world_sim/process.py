@@ -46,14 +46,13 @@ from fleet.wire.auth import NO_AUTH, Keyring
 from fleet.wire.errors import UserError
 from robot_agent.memory import REACH
 from world_sim.model import World, make_world
-from world_sim.node import (GONE_GRACE_S, Alive, LogLine, Out, Received, RunAborted, Shutdown,
-                            Wake, WorldClock, WorldNode, WorldPhase)
+from world_sim.node import (COMMAND_TIMEOUT_S, GONE_GRACE_S, Alive, LogLine, Out, Received, RunAborted,
+                            Shutdown, Wake, WorldClock, WorldNode, WorldPhase)
 
 __all__ = ["RunAborted", "WorldProcess", "add_args", "build_parser", "main", "run"]
 
 log = logging.getLogger("world")
 POLL_S = 0.2  # how often a waiting loop looks at the stop flag
-COMMAND_TIMEOUT_S = 2.0  # lock-step: a frozen robot costs H ticks of this long, then is halted
 MIN_RECORD_LAG = 2  # Flushed(t) comes once Tick(t + 1) is out: tick k can wait for k - 2 at most
 WAKE = Wake()
 

@@ -68,7 +68,7 @@ SUITE_MAPS: dict[str, tuple[str, ...]] = {
     "pocket": ("....", "@.@@"),
     "ring": ("....", ".@@.", "...."),
 }
-# (start, target) cells per robot (x, y with y up); N=2 on every map, N=3 on three
+# (start, target) cells per robot (x, y with y up); N=2 on every map, N=3 on four
 SUITE_PLACEMENTS: dict[tuple[str, int], tuple[tuple[tuple[int, int], tuple[int, int]], ...]] = {
     ("2x2", 2): (((0, 0), (1, 1)), ((1, 1), (0, 0))),
     ("2x3", 2): (((0, 0), (2, 0)), ((2, 0), (0, 0))),
@@ -79,6 +79,8 @@ SUITE_PLACEMENTS: dict[tuple[str, int], tuple[tuple[tuple[int, int], tuple[int, 
     ("3x3-centre", 3): (((0, 0), (2, 2)), ((2, 2), (0, 0)), ((2, 0), (0, 2))),
     ("2x3", 3): (((0, 0), (2, 0)), ((2, 0), (0, 0)), ((1, 1), (1, 0))),
     ("2x2", 3): (((0, 0), (1, 1)), ((1, 1), (0, 0)), ((1, 0), (0, 1))),  # 3 on 4 cells: a rotation
+    # a conga line out of the stem: each robot takes the cell its leader leaves (the goal is reachable)
+    ("t-junction", 3): (((1, 2), (2, 2)), ((1, 1), (1, 2)), ((1, 0), (1, 1))),
 }
 SUITE_SMALL = tuple(k for k in SUITE_PLACEMENTS)
 MUTANTS = ("no-commitment", "no-completeness", "no-widening", "ignore-next")

@@ -12,7 +12,7 @@ from fleet.mission.options import (
     parse_faults,
     scenario_from_args,
 )
-from fleet.mission.results import default_max_ticks, exit_status, show_summary
+from fleet.mission.results import Freeze, default_max_ticks, exit_status, show_summary
 from fleet.mission.scenario import builtin_names, load_scenario
 from fleet.runtime.sim import simulate
 from fleet.wire.auth import NONE, SCHEMES
@@ -26,6 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="tick length: a packet delayed longer misses the next tick (default 1 s, as fleet run)")
     p.add_argument("--halt", action="append", default=[], metavar="ID@TICK",
                    help="the world halts robot ID from TICK on: its controller is dead (repeatable)")
+    p.add_argument("--freeze", action="append", default=[], metavar="ID@TICK",
+                   help="robot ID's controller freezes before stepping TICK (as under SIGSTOP): the world "
+                        "halts it after 3 missed commands, or at a --halt of it if earlier (repeatable)")
     p.add_argument("--rejoin", action="append", default=[], metavar="ID@TICK",
                    help="a new controller of a halted robot rejoins at TICK (repeatable)")
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
@@ -53,7 +56,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise UserError("--tick-s", f"must be positive, got {args.tick_s}")
     net = network_from_args(args, sc, deadline_s=args.tick_s)
     halts, rejoins = parse_faults(args.halt, "--halt", sc), parse_faults(args.rejoin, "--rejoin", sc)
-    check_faults(halts, rejoins)
+    freezes = tuple(Freeze(f.robot, f.tick) for f in parse_faults(args.freeze, "--freeze", sc))
+    check_faults(halts, rejoins, freezes)
     max_ticks = args.max_ticks if args.max_ticks is not None else default_max_ticks(sc)
     if max_ticks < 1:
         raise UserError("--max-ticks", "must be at least 1")
@@ -65,7 +69,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     bar = Progress(max_ticks, len(sc.robots), force=args.progress and not args.json)
     try:
         summary = simulate(sc, args.shield, net, args.seed, max_ticks, completeness=args.completeness,
-                           tick_s=args.tick_s, halts=halts, rejoins=rejoins, auth=args.auth,
+                           tick_s=args.tick_s, halts=halts, rejoins=rejoins, freezes=freezes, auth=args.auth,
                            recorder=recorder, on_tick=lambda fleet: bar.update(*fleet.progress()))
     finally:
         bar.close()

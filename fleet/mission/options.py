@@ -138,8 +138,19 @@ def parse_faults(texts: list[str], option: str, sc: Scenario) -> tuple:
     return tuple(out)
 
 
-def check_faults(halts: tuple, rejoins: tuple) -> None:
-    """Every rejoin follows a halt of the same robot, and a robot is halted at most once between."""
+def check_faults(halts: tuple, rejoins: tuple, freezes: tuple = ()) -> None:
+    """Every rejoin follows a halt of the same robot, and a robot is halted at most once between;
+    a robot freezes at most once, and not while it is halted (a halt at or after a freeze is the
+    world's notice of it)."""
+    seen: dict[int, int] = {}
+    for f in freezes:
+        if f.robot in seen:
+            raise UserError("--freeze", f"robot {f.robot} freezes twice (ticks {seen[f.robot]} and {f.tick})")
+        seen[f.robot] = f.tick
+        last_halt = max((h.tick for h in halts if h.robot == f.robot and h.tick < f.tick), default=None)
+        if last_halt is not None and not any(r.robot == f.robot and last_halt < r.tick <= f.tick for r in rejoins):
+            raise UserError("--freeze", f"robot {f.robot} freezes at tick {f.tick}, but it is halted from "
+                                        f"tick {last_halt} on (no --rejoin between)")
     down: dict[int, int] = {}
     for kind, f in sorted([(0, h) for h in halts] + [(1, r) for r in rejoins], key=lambda x: (x[1].tick, x[0])):
         if kind == 0:

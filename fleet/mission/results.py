@@ -22,6 +22,21 @@ class Fault:
     tick: int
 
 
+@dataclass(frozen=True)
+class Freeze:
+    """``fleet sim --freeze ID@TICK``: robot ID's controller stops dead, as under SIGSTOP, before it
+    steps tick TICK (``after_command``: once it has sent tick TICK's command, so its packet of TICK
+    never goes out).  It sends nothing more and its liveliness token stays, so the world notices
+    only by the commands it misses and halts it after H of them in a row (docs/semantics.md 3b),
+    or at a ``--halt`` of it, whichever comes first.  Why: a dead controller's last packet can be
+    older than the tick before its halt, and its frozen reach set is then larger; ``--halt`` alone
+    always leaves the packet of the tick before."""
+
+    robot: int
+    tick: int
+    after_command: bool = False
+
+
 @dataclass
 class SimResult:
     scenario: str

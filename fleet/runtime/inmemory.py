@@ -17,7 +17,10 @@ instead of a hang.  :meth:`InMemoryFleet.run` returns the world's summary dict.
 Faults (docs/semantics.md 3b, ``fleet sim --halt/--rejoin``) are carried out as processes would
 suffer them: a halted robot's core leaves the bus once it has announced the tick before its halt
 (its controller died), and the world is told so (:class:`world_sim.node.Halt`, as a vanished
-token); a rejoining robot gets a new core (a restarted controller, ``rejoin=``), subscribed when
+token); a frozen robot's core (``fleet sim --freeze``, a :class:`fleet.mission.results.Freeze`) leaves
+the bus without a word, so the world halts it after H missed commands (its ``command_timeout`` on
+the fake clock) or at the robot's ``--halt`` tick (told when that tick's previous Tick goes out, as a
+token that vanishes then); a rejoining robot gets a new core (a restarted controller, ``rejoin=``), subscribed when
 the tick before its rejoin starts, which asks the world to rejoin.  The world runs with
 ``scheduled_faults``, so halted robots neither end nor hold the run, as ``fleet sim``'s rule is.
 
@@ -38,7 +41,7 @@ from collections import deque
 from collections.abc import Callable, Iterable
 
 from fleet.mission.configs import robot_configs
-from fleet.mission.results import Fault, default_max_ticks
+from fleet.mission.results import Fault, Freeze, default_max_ticks
 from fleet.mission.scenario import Scenario
 from fleet.mission.spec import RunSpec
 from fleet.wire import auth, keys, protocol
@@ -120,7 +123,7 @@ class InMemoryFleet:
                  recorder=None, dt: float = 1e-6, ready_timeout: float = 60.0,
                  stall_timeout: float | None = 60.0, wait_for: Iterable[str] = (),
                  halts: Iterable[Fault] = (), rejoins: Iterable[Fault] = (), auth_scheme: str = auth.NONE,
-                 on_tick: Callable[[InMemoryFleet], None] | None = None) -> None:
+                 on_tick: Callable[[InMemoryFleet], None] | None = None, freezes: Iterable[Freeze] = ()) -> None:
         if not dt > 0:
             raise ValueError(f"dt must be positive, got {dt}")
         self.sc, self.shield, self.completeness, self.seed = sc, shield, completeness, seed
@@ -129,6 +132,8 @@ class InMemoryFleet:
         self.memo = protocol.DecodeMemo()
         self.decoding = self.memo.decoding()
         self.halts, self.rejoins = _faults(halts, rejoins)
+        self.freezes: dict[int, Freeze] = {f.robot: f for f in freezes}
+        self.frozen: set[int] = set()  # robots whose controller froze (their token stays)
         self._rings(auth_scheme)
         self._build(network, tick_s, ready_timeout, stall_timeout, tuple(wait_for))
         self._routes: dict[str, list[tuple[tuple, list[_Core]]]] = {}
@@ -163,8 +168,11 @@ class InMemoryFleet:
         wait = wait_for + ((keys.RECORDER,) if self.recorder is not None else ())
         self.world = make_world("kinematic", sc.grid, {r.robot_id: (r.start, r.heading) for r in sc.robots},
                                 sc.r_d, sc.e, tick_s=tick_s)
+        # a frozen controller sends no command: the world goes on without it after the timeout of
+        # fleet run's world, on the fake clock (without freezes it waits for every command)
         clock = world_core.WorldClock(False, tick_s, self.max_ticks, ready_timeout, stall_timeout,
-                                      scheduled_faults=bool(self.halts))
+                                      command_timeout=world_core.COMMAND_TIMEOUT_S if self.freezes else None,
+                                      scheduled_faults=bool(self.halts or self.freezes))
         self.world_node = self._guarded(auth.WORLD, world_core.WorldNode(
             sc, self.shield, self.world, "kinematic", self.seed, clock, wait, self.completeness,
             rings[auth.WORLD], decoding=dec))
@@ -236,6 +244,7 @@ class InMemoryFleet:
             starts = None
             if key == keys.TICK:
                 self.tick = self._tick_of(payload)
+                self._tell_frozen_halts()
                 starts = self.rejoins.get(self.tick)
                 if starts:
                     self._restart(starts)
@@ -271,7 +280,9 @@ class InMemoryFleet:
         log = node.take_log()
         if log:
             self.logs += [(core.name, line) for line in log]
-        if core.robot is not None and core.robot in self.halts:
+        if core.robot is not None and core.robot in self.freezes:
+            self._maybe_freeze(core)
+        if core.live and core.robot is not None and core.robot in self.halts:
             self._maybe_halt(core)
         elif node is self.world_node and self.on_tick is not None and node.k != self._seen_k:
             self._seen_k = node.k
@@ -299,6 +310,28 @@ class InMemoryFleet:
         self._leave(core)
         self.q.append((self.cores[0], world_core.Halt(j, HALTED)))
 
+    def _maybe_freeze(self, core: _Core) -> None:
+        """Robot j's controller freezes before stepping its freeze tick (it has announced the
+        tick before), or right after sending that tick's command: it leaves the bus, unsaid."""
+        f = self.freezes[core.robot]
+        node = core.node
+        due = (node.awaiting is not None and node.awaiting[0] >= f.tick) if f.after_command \
+            else node.next_tick >= f.tick
+        if due:
+            del self.freezes[core.robot]
+            self.frozen.add(core.robot)
+            self._leave(core)
+            self._tell_frozen_halts()  # frozen after its command: its halt may be due this tick
+
+    def _tell_frozen_halts(self) -> None:
+        """A frozen robot's ``--halt`` at k_h: the world hears of it (its token vanishes) while
+        tick k_h - 1 is on, so it halts the robot when tick k_h starts."""
+        for j in sorted(self.frozen):
+            due = self.halts.get(j)
+            while due and due[0] - 1 <= self.tick:
+                due.pop(0)
+                self.q.append((self.cores[0], world_core.Halt(j, HALTED)))
+
     def _leave(self, core: _Core) -> None:
         core.live = False
         self.cores.remove(core)
@@ -311,6 +344,7 @@ class InMemoryFleet:
             old, spec = self.robot_nodes[j], self.sc.robots[self.sc.roster.index(j)]
             core = self._robot(j, (spec.start, spec.heading), rejoin=self.tick + 1,
                                seq0=old.guard.sealer.seq)  # never reuses an earlier (tick, seq)
+            self.frozen.discard(j)
             self.cores.append(core)
         self._routes.clear()
 
@@ -346,6 +380,8 @@ class InMemoryFleet:
             self.halts[core.robot].pop(0)
             self._leave(core)
             self.q.append((self.cores[0], world_core.Halt(core.robot, HALTED)))
+        for core in [c for c in self.cores if c.robot in self.freezes]:
+            self._maybe_freeze(core)  # frozen before tick 0: it came up and never stepped
         names = [c.name for c in self.cores[1:]]
         names += [n for n in world.required if n not in names and n != "world"]
         for name in names:

@@ -28,7 +28,7 @@ from collections.abc import Callable
 from dataclasses import replace
 
 from fleet.mission.configs import robot_configs
-from fleet.mission.results import Fault, SimResult, end_verdict
+from fleet.mission.results import Fault, Freeze, SimResult, end_verdict
 from fleet.mission.scenario import Scenario
 from fleet.runtime.inmemory import InMemoryFleet
 from fleet.safety.ledger import Ledger
@@ -281,13 +281,13 @@ def sim_summary(summary: dict, auth: str = NONE) -> dict:
 def simulate(sc: Scenario, shield: str, network: LossNetwork, seed: int, max_ticks: int,
              completeness: str = REACH, tick_s: float = 1.0, halts: tuple[Fault, ...] = (),
              rejoins: tuple[Fault, ...] = (), auth: str = NONE, recorder=None,
-             on_tick: Callable[[InMemoryFleet], None] | None = None) -> dict:
+             on_tick: Callable[[InMemoryFleet], None] | None = None, freezes: tuple[Freeze, ...] = ()) -> dict:
     """One ``fleet sim`` run: the node cores on the in-memory bus (``recorder``: an open
     :class:`recordings.writer.McapRecorder`, written by the recorder core and closed); the
     :func:`sim_summary` of the world's summary."""
     fleet = InMemoryFleet(sc, shield, completeness, seed, network, max_ticks=max_ticks, tick_s=tick_s,
                           recorder=recorder, halts=halts, rejoins=rejoins, auth_scheme=auth,
-                          on_tick=on_tick)
+                          on_tick=on_tick, freezes=freezes)
     return sim_summary(fleet.run(), auth)
 
 

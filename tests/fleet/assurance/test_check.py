@@ -65,6 +65,27 @@ def test_beta_with_three_robots_on_the_2x2_map_is_safe(rule):
     assert (r.states, r.depth) == {"strict": (7453, 7), "reach": (3539, 5)}[rule]
 
 
+@pytest.mark.parametrize("shield,rule,counts", [
+    ("alpha", "strict", (1299, 6, 1, 0)),
+    ("alpha", "reach", (19646, 7, 1800, 0)),
+    ("beta", "strict", (22546, 11, 420, 5528)),
+])
+def test_three_robots_in_a_conga_line_on_the_t_junction(shield, rule, counts):
+    """N = 3 with a goal every class of alpha can still reach: each robot takes the cell its leader
+    leaves, out of the stem.  Complete, no violation; (classes, depth, goal classes, stuck classes)
+    pinned.  Beta strict has stuck classes where alpha has none (docs/assurance.md, "Liveness
+    findings"): a blind announcement of the leader's own cell holds it, its avoidance backs it into
+    the dead-end arm, and no single yield can undo that.  Beta reach (1,363,479 classes) is the
+    documented full-suite command, too big for CI."""
+    r = check(suite_scenario("t-junction", 3), CheckOptions(shield=shield, completeness=rule))
+    assert r.complete and r.exit_status == 0 and r.violation is None
+    assert (r.states, r.depth, r.goal_states, r.stuck_states) == counts
+    if r.stuck_states:
+        outs = replay_trace(r.model.sc, r.model.opts, r.stuck_trace)
+        assert not any(o.violations for o in outs)
+        assert outs[-1].joint.sensed[1][0] == (0, 2)  # the leader, backed into the dead end
+
+
 def test_no_violation_with_late_packets():
     r = check(suite_scenario("2x3", 2), CheckOptions(shield="alpha", completeness="reach", max_late=2))
     assert r.violation is None and r.complete

@@ -31,6 +31,14 @@ def test_sim_json_reports_the_rule_knowledge_and_halts(capsys) -> None:
     assert json.loads(capsys.readouterr().out)["completeness"] == "strict"
 
 
+def test_sim_freeze_is_halted_by_the_missed_commands(capsys) -> None:
+    """--freeze 4@5: robot 4's controller stops dead before its step of tick 5; the world halts it
+    after H = 3 missed commands (5, 6, 7), at tick 8, and the run goes on to --max-ticks."""
+    assert main(["sim", "--freeze", "4@5", "--max-ticks", "80", "--json"]) == 1
+    s = json.loads(capsys.readouterr().out)
+    assert s["halted"] == {"4": 8} and s["collisions"] == 0 and s["ticks"] == 80
+
+
 def test_sim_alpha_deadlock_exits_1(capsys) -> None:
     assert main(["sim", "--scenario", "paper-n3", "--shield", "alpha", "--json"]) == 1
     s = json.loads(capsys.readouterr().out)
@@ -54,6 +62,10 @@ def test_max_ticks_exits_1(capsys) -> None:
     (["sim", "--halt", "2@3", "--halt", "2@5"], "--halt"),
     (["sim", "--rejoin", "2@5"], "--rejoin"),
     (["sim", "--halt", "2@5", "--rejoin", "2@5"], "--rejoin"),
+    (["sim", "--freeze", "2"], "--freeze"),
+    (["sim", "--freeze", "9@3"], "--freeze"),
+    (["sim", "--freeze", "2@3", "--freeze", "2@7"], "--freeze"),
+    (["sim", "--halt", "2@3", "--freeze", "2@5"], "--freeze"),
     (["sim", "--tick-s", "0"], "--tick-s"),
     (["sim", "--delay", "inf"], "--delay"),
     (["sim", "--jitter", "nan"], "--jitter"),

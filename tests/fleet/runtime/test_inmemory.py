@@ -224,6 +224,44 @@ def test_fleet_sim_prints_the_reference_models_summary() -> None:
         assert tuple(s) == SIM_FIELDS and s == ref
 
 
+@pytest.mark.parametrize("shield", SHIELDS)
+@pytest.mark.parametrize("after_command", [False, True])
+def test_a_frozen_controller_is_halted_after_h_missed_commands_and_no_one_stalls(shield: str,
+                                                                                after_command: bool) -> None:
+    """``fleet sim --freeze``: robot 2's controller stops dead (its token stays) before its step of
+    tick 5, or right after sending tick 5's command, so that tick's packet (and under alpha its
+    digest) never comes.  The world goes on without the packet ``command_timeout`` after the tick
+    (the relay delivers: a lost packet to the others), misses the next H commands and halts it;
+    robot 2 moves no more.  Before the fix a controller frozen after its command stalled the
+    lock-step run until the stall timeout, and under alpha any frozen controller did (the digest)."""
+    from fleet.mission.results import Fault, Freeze
+    sc = load_scenario("paper-n4")
+    fleet = InMemoryFleet(sc, shield, "reach", 0, network(0, 0.0), max_ticks=60,
+                          freezes=(Freeze(2, 5, after_command),))
+    s = fleet.run()
+    k_h = 5 + after_command + 3  # H = 3 commands missed in a row
+    assert s["end"] == "max-ticks" and s["ticks"] == 60 and s["collisions"] == 0, s["end"]
+    assert s["halted"] == {"2": k_h} and s["halts"] == [[2, k_h, "3 commands missed in a row"]]
+    dead = InMemoryFleet(sc, shield, "reach", 0, network(0, 0.0), max_ticks=60, halts=(Fault(2, 5),)).run()
+    got, before = s["paths"]["2"], dead["paths"]["2"]  # its cells up to tick 4, and tick 5's move
+    assert got[:len(before)] == before and len(got) - len(before) <= after_command
+    excused = [ln.text for _, ln in fleet.logs if "the relay goes on without them" in ln.text]
+    assert excused == (["world: tick 5: no packet from robot(s) 2 2 s after the tick: the relay goes on "
+                        "without them"] if after_command else [])
+
+
+def test_a_freeze_at_the_halt_tick_is_the_halt() -> None:
+    """A controller frozen before its step of tick k and halted at k is ``--halt j@k``: the same
+    run (the world hears of it one message earlier, within the same tick)."""
+    from fleet.mission.results import Fault, Freeze
+    sc = load_scenario("paper-n4")
+    a = InMemoryFleet(sc, "beta", "reach", 2, network(2, 0.3), max_ticks=120, halts=(Fault(3, 7),)).run()
+    b = InMemoryFleet(sc, "beta", "reach", 2, network(2, 0.3), max_ticks=120, halts=(Fault(3, 7),),
+                      freezes=(Freeze(3, 7),)).run()
+    assert a["halted"] == b["halted"] == {"3": 7}
+    assert {k: a[k] for k in AGREE + ("paths",)} == {k: b[k] for k in AGREE + ("paths",)}
+
+
 def test_a_robot_halted_for_good_does_not_end_the_run_early() -> None:
     """fleet sim's rule: a halted robot neither ends nor holds the run; it ticks to --max-ticks."""
     from fleet.mission.results import Fault

@@ -4,7 +4,8 @@ A :class:`tap.Tap` on the run's prefix triggers every fault on what it observes 
 ``Tick`` number, a robot listed halted), never on elapsed time; the timeouts are failure guards.
 - SIGKILL of a robot mid-run with ``--restart on-failure``: it rejoins (docs/semantics.md 3b),
   every robot arrives, 0 violations, the restart is counted;
-- the same without restarts: the world halts it and the others go on, 0 violations;
+- the same without restarts: the world halts it, 0 violations, and the others go on exactly as in
+  ``fleet sim`` with the same fault (``--freeze`` where the tap last heard it, halted then);
 - SIGSTOP of a robot: halted within H ticks of its first missed command (ticks, not seconds);
   after SIGCONT it asks to rejoin by itself and the fleet arrives;
 - SIGKILL of the recorder with restarts: the recording goes on in ``run.1.mcap``, ``fleet
@@ -132,26 +133,56 @@ def test_a_killed_robot_restarts_rejoins_and_every_robot_arrives(tmp_path) -> No
     assert s["culprit"] is None and s["stopped_by"] is None
 
 
+def the_same_fault_in_fleet_sim(run: Run, k_h: int) -> dict:
+    """The world's summary of ``fleet sim``'s run of paper-n3 (same options as :func:`start`) with
+    robot 2 frozen where the tap last heard it and halted at ``k_h``: after its command of tick c
+    when that command's packet never came, else before the tick after its last packet (or
+    Withheld)."""
+    import argparse
+
+    from fleet.mission.options import add_scenario_args, network_from_args, scenario_from_args
+    from fleet.mission.results import Fault, Freeze
+    from fleet.runtime.inmemory import InMemoryFleet
+    last = max((m.tick for m in run.tap.of(Packet) if m.sender == 2), default=-1)
+    last = max([last] + [m.tick for m in run.tap.of(protocol.Withheld) if m.robot == 2])
+    cmd = max((m.tick for m in run.tap.of(protocol.Command) if m.robot == 2), default=-1)
+    freeze = Freeze(2, cmd, after_command=True) if cmd > last else Freeze(2, last + 1)
+    p = argparse.ArgumentParser()
+    add_scenario_args(p)
+    a = p.parse_args(["--scenario", "paper-n3", "--completeness", "reach", "--max-ticks", MAX_TICKS])
+    sc = scenario_from_args(a)
+    fleet = InMemoryFleet(sc, a.shield, a.completeness, a.seed, network_from_args(a, sc, deadline_s=1.0),
+                          max_ticks=a.max_ticks, halts=(Fault(2, k_h),), freezes=(freeze,))
+    return fleet.run() | {"freeze": freeze, "last_packet": last}
+
+
 def test_without_restart_a_killed_robot_is_halted_and_the_others_go_on(tmp_path) -> None:
-    """Robot 2 dies early (frozen at the first Tick the tap sees, so the fleet can be at most a
-    tick ahead, then killed): fleet sim with ``--halt 2@K`` for K <= 5 brings 1 and 3 home."""
+    """Robot 2 dies early (frozen at the first Tick the tap sees, then killed).  The world halts
+    it at k_h, by its vanished token or by H missed commands, whichever it saw first, and the
+    others go on exactly as in ``fleet sim`` with the same fault (robot 2 frozen where the tap
+    last heard it, halted at k_h).  With its packet of tick k_h - 1 out (frozen age 0, docs/
+    semantics.md 3b) paper-n3 leaves 1 and 3 a way round; an older last packet freezes a larger
+    reach set, which can wall robot 3 off for good (safely): ``fleet sim --freeze 2@1`` shows it,
+    and a loaded machine can make the world notice the kill only by the missed commands."""
     with Run(tmp_path) as run:
         run.at_tick(1)
         pid = child(run.p, "--id 2 ")
         os.kill(pid, signal.SIGSTOP)
         os.kill(pid, signal.SIGKILL)
         rc, s, err = finish(run.p)
-    assert rc == 1 and s is not None, err
+    assert s is not None, err
     assert s["collisions"] == 0 and "2" in s["halted"] and s["rejoins"] == []
-    assert s["halted"]["2"] <= 5, s["halts"]  # the precondition of the map allowing the others
+    k_h = s["halted"]["2"]
     assert [(f["component"], f["action"]) for f in s["faults"]] == [("robot-2", "halted")]
     assert "robot-2" in err and "signal 9" in err and "Traceback" not in err
-    others = [a for i, a in zip((1, 2, 3), s["arrived"]) if i != 2]
-    last = max((p.tick for p in run.tap.of(Packet) if p.sender == 2), default=None)
-    frozen = (s["halted"]["2"] - 1 - last) if last is not None else None  # its frozen age (3b)
-    assert s["end"] == "others arrived" and all(others), (  # paper-n3 leaves them a way round
-        f"robot 2 halted at {s['halted']['2']}, last packet of tick {last} (frozen age {frozen}): "
-        + json.dumps({k: s.get(k) for k in ("arrived", "end", "ticks", "halts", "deadlock", "stalled")}))
+    ref = the_same_fault_in_fleet_sim(run, k_h)
+    assert ref["halted"] == {"2": k_h} and ref["collisions"] == 0
+    same = {k: s[k] for k in ("arrived", "paths")}  # fleet sim's scheduled halts tick to max-ticks
+    assert same == {k: ref[k] for k in same}, (
+        f"robot 2 halted at {k_h}, {ref['freeze']}: fleet run gave {json.dumps(same)[:2000]}, fleet sim "
+        f"{json.dumps({k: ref[k] for k in same})[:2000]}")
+    if ref["last_packet"] == k_h - 1:  # frozen age 0: paper-n3 leaves the others a way round
+        assert rc == 1 and s["end"] == "others arrived" and s["arrived"] == [True, False, True], s
 
 
 def test_a_frozen_robot_is_halted_within_h_ticks_and_rejoins_when_it_thaws(tmp_path) -> None:
