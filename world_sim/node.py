@@ -295,11 +295,13 @@ class WorldNode:
         robots to rejoin, or of a vanished recorder's comeback (the earliest)."""
         if self.phase is WorldPhase.COLLECTING_COMMANDS and self.clock.command_timeout is not None:
             return self.t_tick + self.clock.command_timeout
+        silent = self.t_executed + self.clock.command_timeout \
+            if self.clock.command_timeout is not None and self._silent_wait() else None
+        if self.phase is WorldPhase.LAST_DELIVERY:
+            return silent
         if self.phase is not WorldPhase.WAITING_FOR_DELIVERY:
             return None
-        due = []
-        if self.clock.command_timeout is not None and self._silent_wait():
-            due.append(self.t_executed + self.clock.command_timeout)
+        due = [] if silent is None else [silent]
         if self.parked_since is not None:
             due.append(self.parked_since + self.clock.rejoin_wait)
         if self.recorder_gone is not None:
@@ -307,10 +309,11 @@ class WorldNode:
         return min(due, default=None)
 
     def _silent_wait(self) -> bool:
-        """Whether the delivery wait may be waiting on a silent robot: tick k - 1's delivery is
-        not in and its robots are not excused yet, or (shield alpha) a digest is missing."""
-        return (self.k - 1 not in self.delivered and self.excused_tick != self.k - 1) \
-            or not self._have_digests(self.k)
+        """Whether the delivery wait may be waiting on a silent robot and its deadline has not
+        fired yet (once per tick, so a passed deadline never makes the driver poll): tick
+        k - 1's delivery is not in, or (shield alpha) a digest is missing."""
+        return self.excused_tick != self.k - 1 and (self.k - 1 not in self.delivered
+                                                    or not self._have_digests(self.k))
 
     def _silent_late(self, now: float) -> bool:
         """Lock-step: ``command_timeout`` has passed since tick k - 1 was executed."""
@@ -326,12 +329,14 @@ class WorldNode:
         3b).  Without this a robot frozen between its command and its packet stalled the whole
         lock-step run until the stall timeout (``fleet sim --freeze``'s ``after_command`` found it)."""
         k = self.k - 1
-        if k in self.delivered or self.excused_tick == k or not self._silent_late(now):
+        if self.excused_tick == k or not self._silent_late(now):
             return None
-        self.excused_tick = k
+        self.excused_tick = k  # from now on the digests of tick k + 1 are not waited for either
+        if k in self.delivered:
+            return None
         silent = tuple(i for i in self.expected() if (i, k) not in self.packets and i not in self.malformed)
         if not silent:
-            return []
+            return None
         self._say(INFO, f"world: tick {k}: no packet from robot(s) {', '.join(map(str, silent))} "
                         f"{self.clock.command_timeout:g} s after the tick: the relay goes on without them")
         return [Out(keys.MISSED, protocol.encode(protocol.Missed(k, silent)))]
@@ -669,12 +674,12 @@ class WorldNode:
         if phase is WorldPhase.COLLECTING_COMMANDS:
             return self._await_commands(now)
         if phase is WorldPhase.WAITING_FOR_DELIVERY:
-            digests = self._have_digests(self.k) or self._silent_late(now)  # a frozen robot sends none
-            if self.k - 1 in self.delivered and digests and not self.paused:
-                return self._next_tick(now)
             excused = self._excuse_silent(now)
             if excused is not None:
                 return excused
+            digests = self._have_digests(self.k) or self.excused_tick == self.k - 1  # a frozen robot sends none
+            if self.k - 1 in self.delivered and digests and not self.paused:
+                return self._next_tick(now)
             if self.paused:
                 self.last_progress = now  # a paused run is not stalled
             return self._halt_or_stall(now)
@@ -685,6 +690,9 @@ class WorldNode:
         # LAST_DELIVERY: let the last packets' fate be counted
         if self.k - 1 in self.delivered:
             return self._finish(now)
+        excused = self._excuse_silent(now)
+        if excused is not None:
+            return excused
         return self._halt_or_stall(now)
 
     def _halt_or_stall(self, now: float) -> list[Out] | None:

@@ -140,6 +140,7 @@ class InMemoryFleet:
         self.q: deque[tuple[_Core, object]] = deque()
         self.now = 0.0
         self.tick = 0           # the latest Tick on the bus (the sink's and the recording's tick)
+        self.ticked = False     # a Tick has been on the bus
         self.log_ns = -1        # the recorder's receive time of the last message put
         self.events = 0         # events handed to a core
         self.messages = 0       # messages put on the bus
@@ -243,7 +244,7 @@ class InMemoryFleet:
             self.messages += 1
             starts = None
             if key == keys.TICK:
-                self.tick = self._tick_of(payload)
+                self.tick, self.ticked = self._tick_of(payload), True
                 self._tell_frozen_halts()
                 starts = self.rejoins.get(self.tick)
                 if starts:
@@ -306,7 +307,7 @@ class InMemoryFleet:
         due = self.halts[j]
         if not due or core.node.next_tick < due[0]:
             return
-        due.pop(0)
+        self._moot_freeze(j, due.pop(0))
         self._leave(core)
         self.q.append((self.cores[0], world_core.Halt(j, HALTED)))
 
@@ -323,9 +324,19 @@ class InMemoryFleet:
             self._leave(core)
             self._tell_frozen_halts()  # frozen after its command: its halt may be due this tick
 
+    def _moot_freeze(self, j: int, k_h: int) -> None:
+        """A halt at ``k_h`` took robot j's controller first: a freeze due by then is moot (one
+        after a later rejoin is the new controller's)."""
+        f = self.freezes.get(j)
+        if f is not None and f.tick <= k_h:
+            del self.freezes[j]
+
     def _tell_frozen_halts(self) -> None:
         """A frozen robot's ``--halt`` at k_h: the world hears of it (its token vanishes) while
-        tick k_h - 1 is on, so it halts the robot when tick k_h starts."""
+        tick k_h - 1 is on, so it halts the robot when tick k_h starts (never before Tick(0):
+        a halt at 0 is handled when the fleet goes live)."""
+        if not self.ticked:
+            return
         for j in sorted(self.frozen):
             due = self.halts.get(j)
             while due and due[0] - 1 <= self.tick:
@@ -377,7 +388,7 @@ class InMemoryFleet:
         world = self.world_node
         self._handle(self.cores[0], WAKE)  # the world driver's first event starts its clock
         for core in [c for c in self.cores if self.halts.get(c.robot, [None])[0] == 0]:
-            self.halts[core.robot].pop(0)
+            self._moot_freeze(core.robot, self.halts[core.robot].pop(0))
             self._leave(core)
             self.q.append((self.cores[0], world_core.Halt(core.robot, HALTED)))
         for core in [c for c in self.cores if c.robot in self.freezes]:

@@ -210,3 +210,30 @@ def test_a_tick_period_for_a_lock_step_run_is_counted_and_dropped(world_node) ->
     h.all_delivered(0)
     assert not h.of(protocol.TickPeriod) and h.node.tick_s == 1.0
     assert h.node.bad.counts["tick period in lock-step"] == 1
+
+
+def test_a_silent_robots_deadline_fires_once_and_excuses_only_the_packets_not_seen(world_node) -> None:
+    """Lock-step, ``command_timeout`` after tick k was executed with its delivery not in: the world
+    tells the relay to go on without the packets it has not seen (``Missed``, once) and stops
+    waiting for the digests of k + 1; the deadline is then not returned again, so a driver never
+    polls on a passed one (found in review: with the relay gone it was returned for ever, and
+    the world process spun)."""
+    h = world_node("paper-n3", shield="alpha", command_timeout=2.0, comeback_s=10.0, stall_timeout=60.0)
+    h.go_live()
+    h.now = 0.1
+    h.decide(0)
+    h.all_delivered(0)
+    for i in h.sc.roster:
+        h.msg("DIGEST", protocol.Digest(1, i, 7), i)
+    h.now = 0.3
+    h.decide(1)  # tick 1 executed at 0.3
+    for i in (1, 3):  # robot 2 froze after its command: no packet of tick 1
+        h.send_packet(h.packet(i, 1, cell=h.node.states[i][0]))
+    assert h.node.next_deadline() == 2.3
+    assert h.send(Wake(), at=2.2) == []
+    missed = h.of(protocol.Missed, h.send(Wake(), at=2.3))
+    assert missed == [protocol.Missed(1, (2,))]
+    assert "no packet from robot(s) 2 2 s after the tick" in h.node.take_log()[-1].text
+    h.send(Alive("relay", False), at=2.4)  # nothing comes now: the deadline is the relay's comeback
+    assert h.node.next_deadline() == 12.4 and h.of(protocol.Missed, h.send(Wake(), at=5.0)) == []
+    assert h.node.next_deadline() == 12.4

@@ -250,6 +250,35 @@ def test_a_frozen_controller_is_halted_after_h_missed_commands_and_no_one_stalls
                         "without them"] if after_command else [])
 
 
+def test_a_robot_frozen_after_its_last_command_does_not_hold_the_end() -> None:
+    """Frozen after the command of the last tick: the last delivery goes on without its packet
+    ``command_timeout`` later (2 s on the fake clock), not at the stall timeout (found in review)."""
+    from fleet.mission.results import Freeze
+    fleet = InMemoryFleet(load_scenario("paper-n4"), "beta", "reach", 0, network(0, 0.0), max_ticks=10,
+                          freezes=(Freeze(2, 9, True),))
+    s = fleet.run()
+    assert s["end"] == "max-ticks" and s["ticks"] == 10 and fleet.now < 5.0
+    assert [ln.text for n, ln in fleet.logs if n == "world" and "no packet" in ln.text] == [
+        "world: tick 9: no packet from robot(s) 2 2 s after the tick: the relay goes on without them"]
+
+
+@pytest.mark.parametrize("freeze, halts, rejoins, halted", [
+    ((2, 0), ((2, 1),), (), {"2": 1}),          # told during tick 0, halted from 1 (not at 0)
+    ((2, 0), ((2, 0),), ((2, 5),), {}),         # the halt at 0 takes the controller: the freeze is moot
+    ((2, 4), ((2, 2),), ((2, 3),), {"2": 7}),   # a freeze after a rejoin is the new controller's
+])
+def test_freezes_with_halts_and_rejoins(freeze, halts, rejoins, halted) -> None:
+    from fleet.mission.results import Fault, Freeze
+    sc = load_scenario("paper-n4")
+    s = InMemoryFleet(sc, "beta", "reach", 0, network(0, 0.0), max_ticks=80, freezes=(Freeze(*freeze),),
+                      halts=tuple(Fault(*h) for h in halts), rejoins=tuple(Fault(*r) for r in rejoins)).run()
+    assert s["halted"] == halted and s["collisions"] == 0
+    if not halted:  # as if never frozen
+        ref = InMemoryFleet(sc, "beta", "reach", 0, network(0, 0.0), max_ticks=80,
+                            halts=tuple(Fault(*h) for h in halts), rejoins=tuple(Fault(*r) for r in rejoins)).run()
+        assert s["paths"] == ref["paths"] and s["arrived"] == ref["arrived"]
+
+
 def test_a_freeze_at_the_halt_tick_is_the_halt() -> None:
     """A controller frozen before its step of tick k and halted at k is ``--halt j@k``: the same
     run (the world hears of it one message earlier, within the same tick)."""
