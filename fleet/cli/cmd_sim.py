@@ -17,6 +17,7 @@ from fleet.mission.scenario import builtin_names, load_scenario
 from fleet.runtime.sim import simulate
 from fleet.wire.auth import NONE, SCHEMES
 from fleet.wire.errors import UserError
+from world_sim.node import WorldClock
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -57,7 +58,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     net = network_from_args(args, sc, deadline_s=args.tick_s)
     halts, rejoins = parse_faults(args.halt, "--halt", sc), parse_faults(args.rejoin, "--rejoin", sc)
     freezes = tuple(Freeze(f.robot, f.tick) for f in parse_faults(args.freeze, "--freeze", sc))
-    check_faults(halts, rejoins, freezes)
+    check_faults(halts, rejoins, freezes, WorldClock.halt_after)
     max_ticks = args.max_ticks if args.max_ticks is not None else default_max_ticks(sc)
     if max_ticks < 1:
         raise UserError("--max-ticks", "must be at least 1")

@@ -138,11 +138,13 @@ def parse_faults(texts: list[str], option: str, sc: Scenario) -> tuple:
     return tuple(out)
 
 
-def check_faults(halts: tuple, rejoins: tuple, freezes: tuple = ()) -> None:
+def check_faults(halts: tuple, rejoins: tuple, freezes: tuple = (), halt_after: int = 3) -> None:
     """Every rejoin follows a halt of the same robot, and a robot is halted at most once between;
-    a robot freezes at most once, and not while it is halted (a halt at or after a freeze is the
-    world's notice of it)."""
+    a robot freezes at most once, and not while it is halted.  A freeze at F is a halt at
+    F + ``halt_after`` (the world's H missed commands), or at a ``--halt`` of the robot within
+    [F, F + H], its notice; so a frozen robot may rejoin after that."""
     seen: dict[int, int] = {}
+    implied = []
     for f in freezes:
         if f.robot in seen:
             raise UserError("--freeze", f"robot {f.robot} freezes twice (ticks {seen[f.robot]} and {f.tick})")
@@ -151,13 +153,23 @@ def check_faults(halts: tuple, rejoins: tuple, freezes: tuple = ()) -> None:
         if last_halt is not None and not any(r.robot == f.robot and last_halt < r.tick <= f.tick for r in rejoins):
             raise UserError("--freeze", f"robot {f.robot} freezes at tick {f.tick}, but it is halted from "
                                         f"tick {last_halt} on (no --rejoin between)")
+        k_h = f.tick + getattr(f, "after_command", False) + halt_after
+        if not any(h.robot == f.robot and f.tick <= h.tick <= k_h for h in halts):
+            implied.append(_fault(f.robot, k_h))
     down: dict[int, int] = {}
-    for kind, f in sorted([(0, h) for h in halts] + [(1, r) for r in rejoins], key=lambda x: (x[1].tick, x[0])):
+    events = [(0, h) for h in tuple(halts) + tuple(implied)] + [(1, r) for r in rejoins]
+    for kind, f in sorted(events, key=lambda x: (x[1].tick, x[0])):
         if kind == 0:
             if f.robot in down:
                 raise UserError("--halt", f"robot {f.robot} is halted twice (ticks {down[f.robot]} and {f.tick})")
             down[f.robot] = f.tick
         elif f.robot not in down or down[f.robot] >= f.tick:
-            raise UserError("--rejoin", f"robot {f.robot} rejoins at tick {f.tick} without an earlier --halt")
+            raise UserError("--rejoin", f"robot {f.robot} rejoins at tick {f.tick} without an earlier --halt "
+                                        "(or a --freeze halted by then)")
         else:
             del down[f.robot]
+
+
+def _fault(robot: int, tick: int):
+    from fleet.mission.results import Fault
+    return Fault(robot, tick)

@@ -37,6 +37,9 @@ def test_sim_freeze_is_halted_by_the_missed_commands(capsys) -> None:
     assert main(["sim", "--freeze", "4@5", "--max-ticks", "80", "--json"]) == 1
     s = json.loads(capsys.readouterr().out)
     assert s["halted"] == {"4": 8} and s["collisions"] == 0 and s["ticks"] == 80
+    assert main(["sim", "--freeze", "4@5", "--rejoin", "4@12", "--json"]) == 0  # restarted after its halt
+    s = json.loads(capsys.readouterr().out)
+    assert s["all_arrived"] and s["halted"] == {} and s["collisions"] == 0
 
 
 def test_sim_alpha_deadlock_exits_1(capsys) -> None:
@@ -66,6 +69,7 @@ def test_max_ticks_exits_1(capsys) -> None:
     (["sim", "--freeze", "9@3"], "--freeze"),
     (["sim", "--freeze", "2@3", "--freeze", "2@7"], "--freeze"),
     (["sim", "--halt", "2@3", "--freeze", "2@5"], "--freeze"),
+    (["sim", "--freeze", "2@5", "--rejoin", "2@8"], "--rejoin"),  # halted at 8 only
     (["sim", "--tick-s", "0"], "--tick-s"),
     (["sim", "--delay", "inf"], "--delay"),
     (["sim", "--jitter", "nan"], "--jitter"),
