@@ -62,11 +62,14 @@ def finish(p: subprocess.Popen) -> tuple[int, dict | None, str]:
 
 def child(p: subprocess.Popen, needle: str) -> int:
     """The pid of the fleet's child whose command line contains ``needle``."""
+    seen = []
     for k in children_of(p.pid):
         with open(f"/proc/{k}/cmdline", "rb") as f:
-            if needle in f.read().replace(b"\0", b" ").decode() + " ":
-                return k
-    raise AssertionError(f"no child with {needle!r}")
+            cmd = f.read().replace(b"\0", b" ").decode() + " "
+        if needle in cmd:
+            return k
+        seen.append(cmd[:120])
+    raise AssertionError(f"no child with {needle!r} among {seen}")
 
 
 BUSES = ("open", "usrpwd", "tls")
@@ -77,9 +80,11 @@ class Run:
     (``--open-bus``, the tap's token ``alive/tap``), or locked down with the tap as ``cli`` (its
     token ``alive/cli``): ``usrpwd``, fleet run's default, with the per-run credentials it writes
     under its temporary directory (in TMPDIR, which :func:`start` sets to ``tmp``), or ``tls``,
-    with the certificates of ``fleet certs``."""
+    with the certificates of ``fleet certs``.  ``tap``: the tap's class; ``hold``: the tap's token
+    (which tick 0 waits for) is declared only by :meth:`go`, so a test can prepare on a fleet that
+    is up but not ticking (a lock-step run of paper-n3 takes well under a second)."""
 
-    def __init__(self, tmp, *args: str, bus: str = "open") -> None:
+    def __init__(self, tmp, *args: str, bus: str = "open", tap: type = Tap, hold: bool = False) -> None:
         assert bus in BUSES, bus
         self.prefix = new_prefix("restart")
         self.ep = f"{'tls' if bus == 'tls' else 'tcp'}/127.0.0.1:{free_port()}"
@@ -94,12 +99,18 @@ class Run:
         try:
             if bus == "usrpwd":  # the supervisor's Supervisor.log_dir: mkdtemp(prefix="fleet-run-")
                 cred = str(wait_for_file(tmp, "fleet-run-*/credentials/cli.json", GUARD_S))
-            self.tap = Tap(self.ep, self.prefix, credentials=cred)  # tick 0 waits for its token: it sees every tick
-            self.token = self.tap.session.liveliness().declare_token(keys.full(self.prefix, keys.alive(me)))
+            self.tap = tap(self.ep, self.prefix, credentials=cred)  # tick 0 waits for its token: it sees every tick
+            self.me, self.token = me, None
+            if not hold:
+                self.go()
         except BaseException:
             self.p.kill()
             self.p.communicate(timeout=GUARD_S)
             raise
+
+    def go(self) -> None:
+        """Declare the tap's token: the fleet starts tick 0."""
+        self.token = self.tap.session.liveliness().declare_token(keys.full(self.prefix, keys.alive(self.me)))
 
     def at_tick(self, k: int) -> None:
         assert self.tap.wait_for(lambda t: t.last_tick() >= k, GUARD_S), "the fleet never got there"
@@ -113,7 +124,8 @@ class Run:
         return self
 
     def __exit__(self, *exc) -> None:
-        self.token.undeclare()
+        if self.token is not None:
+            self.token.undeclare()
         self.tap.close()
         if self.p.poll() is None:
             self.p.kill()
@@ -190,18 +202,23 @@ def test_a_frozen_robot_is_halted_within_h_ticks_and_rejoins_when_it_thaws(tmp_p
         run.at_tick(3)
         pid = child(run.p, "--id 2 ")
         os.kill(pid, signal.SIGSTOP)
-        frozen_at = run.tap.last_tick()  # its last command is for this tick at the latest
         try:
             assert run.tap.wait_for(lambda t: run.halted(2), GUARD_S)
+            [(first, k_h)] = run.halted(2)[:1]
+            # its last command before the freeze, read while it is still frozen (the tap may lag
+            # the robot by a tick, so not the tap's last Tick at the SIGSTOP; what it sent before
+            # the freeze was out H ticks ago, and nothing can come before SIGCONT)
+            last_cmd = max(m.tick for m in run.tap.of(protocol.Command) if m.robot == 2)
         finally:
             os.kill(pid, signal.SIGCONT)
-        [(first, k_h)] = run.halted(2)[:1]
         rc, s, err = finish(run.p)
-    assert first == k_h and k_h <= frozen_at + 1 + H  # noticed within H ticks, not at the lease
+    assert first == k_h and k_h <= last_cmd + 1 + H  # noticed within H ticks, not at the lease
     assert rc == 0 and s["all_arrived"] and s["collisions"] == 0, err
     # whichever the world saw first: H missed commands, or the frozen session's token gone
     assert s["halts"][0][:2] == [2, k_h]
     assert s["halts"][0][2] in (f"{H} commands missed in a row", "liveliness token gone")
+    if s["halts"][0][2].endswith("missed in a row"):  # missed from the tick after its last command
+        assert k_h == last_cmd + 1 + H
     assert [r for r, _ in s["rejoins"]] == [2]  # it asked by itself once it saw itself halted
 
 
@@ -304,59 +321,78 @@ def packets_of(t: Tap, tick: int) -> dict[int, Packet]:
 
 
 class FreezingTap(Tap):
-    """A tap that SIGSTOPs one process from the Zenoh callback the moment a message it waits for
+    """A tap that SIGSTOPs processes from the Zenoh callback the moment a message it waits for
     arrives (a main-thread reaction could come ticks too late: a lock-step tick takes ~5 ms)."""
 
-    victim: int | None = None
+    victims: tuple[int, ...] = ()
     trigger: object = None  # (rel, message) -> bool
 
     def _on(self, rel: str, data: bytes) -> None:
         super()._on(rel, data)
-        trigger, victim = self.trigger, self.victim
-        if trigger is not None and victim is not None and trigger(rel, self.messages[-1][1]):
-            os.kill(victim, signal.SIGSTOP)
+        trigger, victims = self.trigger, self.victims
+        if trigger is not None and victims and trigger(rel, self.messages[-1][1]):
+            for v in victims:
+                os.kill(v, signal.SIGSTOP)
             self.trigger = None
 
 
-def freeze_before_delivery(tap: FreezingTap, pid: int, u: int) -> bool:
-    """Freeze the relay (``pid``) as its Delivery(u-1) arrives; True when it provably had not
-    delivered tick u: stopped before Poses(u+1), which the robots need for their packets of u."""
-    tap.victim, tap.trigger = pid, lambda rel, m: isinstance(m, protocol.Delivery) and m.tick == u - 1
-    assert tap.wait_for(lambda t: t.trigger is None, GUARD_S), "no Delivery(u-1)"
-    assert wait_stopped(pid)
-    early = not [m for m in tap.of(protocol.Poses) if m.tick >= u + 1]
+def caught_up(tap: Tap, other: Tap, n: int) -> None:
+    """Wait until ``tap`` has heard what the router forwarded before now: a marker put by another
+    session goes through the router after it (a loaded tap lags the fleet by ticks)."""
+    marker = f"sync {n}".encode()
+    other.put("tap/sync", marker)
+    assert tap.wait_for(lambda t: any(k == "tap/sync" and m == marker for k, m in t.messages), GUARD_S)
+
+
+def freeze_relay_before_a_delivery(tap: FreezingTap, relay: int, world: int, other: Tap, start) -> int:
+    """Stop the relay with tick u undelivered and every Inbox and the Delivery of u - 1 out; u.
+
+    No race with the fleet: the world is frozen first (from the tap's callback, on a Tick), and
+    while it is, no robot can send a packet of a tick the world has not executed (it needs that
+    tick's Poses).  Caught up on what the world sent (T its last Tick), u is T when Poses(T+1) is
+    not out, else T + 1; the relay then delivers u - 1 and cannot deliver u, so it is stopped
+    once Delivery(u-1) is heard, and the world thawed: the robots' packets of u reach a relay
+    that is frozen."""
+    tap.victims, tap.trigger = (world,), lambda rel, m: isinstance(m, protocol.Tick) and m.tick >= 2
+    start()  # the fleet starts ticking only now
+    assert tap.wait_for(lambda t: t.trigger is None, GUARD_S), "no Tick(2)"
+    assert wait_stopped(world)
+    caught_up(tap, other, 0)
+    last = tap.last_tick()
+    u = last + 1 if [m for m in tap.of(protocol.Poses) if m.tick >= last + 1] else last
+    assert tap.wait_for(lambda t: any(m.tick == u - 1 for m in t.of(protocol.Delivery)), GUARD_S), "no Delivery(u-1)"
+    os.kill(relay, signal.SIGSTOP)
+    assert wait_stopped(relay)
+    caught_up(tap, other, 1)
+    assert not [m for m in tap.of(protocol.Delivery) if m.tick >= u]  # it cannot have delivered u
+    os.kill(world, signal.SIGCONT)
     assert tap.wait_for(lambda t: len(packets_of(t, u)) == 3, GUARD_S), "no packets of tick u"
-    return early and not [m for m in tap.of(protocol.Delivery) if m.tick >= u]
+    return u
 
 
 def test_a_relay_killed_between_its_inboxes_and_its_delivery_leaves_unknown_knowledge(tmp_path) -> None:
-    """The relay is frozen as its Delivery(u-1) arrives (tick u's packets cannot have reached it:
-    they need Tick(u), every command and Poses(u+1) first; if the freeze came later it is thawed
-    and tried again a few ticks on).  Robot 1 then gets a final Inbox(u) with the others' packets
+    """The relay is frozen with its Delivery(u-1) out and tick u's packets not yet in
+    (:func:`freeze_relay_before_a_delivery`: the world is frozen first, so nothing races).  Robot 1 then gets a final Inbox(u) with the others' packets
     of tick u, as a relay dying mid-delivery would hand it over (an open bus without
     authentication lets the tap put it as the relay), and the relay is killed.  Its successor
     closes tick u blind: the world counts tick u's fates unknown, and robot 1's knowledge, which
     no Delivery records, is never taken for a violation."""
-    with Run(tmp_path, "--restart", "on-failure", "--auth", "none") as run:
-        tap = FreezingTap(run.ep, run.prefix)
-        try:
-            run.at_tick(1)
+    with Run(tmp_path, "--restart", "on-failure", "--auth", "none", tap=FreezingTap, hold=True) as run:
+        tap, pid, other = run.tap, None, Tap(run.ep, run.prefix)
+        try:  # the fleet is up and waits for the tap's token: the first freeze is set before tick 0
+            assert tap.wait_for(lambda t: {"world", "relay"} <= t.alive, GUARD_S), "the fleet never came up"
             pid = child(run.p, "lifeline netem ")
-            for _attempt in range(8):  # a few ticks ahead of what the run's tap saw: this tap hears it
-                u = run.tap.last_tick() + 5
-                if freeze_before_delivery(tap, pid, u):
-                    break
-                os.kill(pid, signal.SIGCONT)
-            else:
-                raise AssertionError("the relay was never frozen before its delivery")
+            world = child(run.p, "lifeline world_sim ")
+            u = freeze_relay_before_a_delivery(tap, pid, world, other, run.go)
             ps = packets_of(tap, u)
             inbox = protocol.Inbox(u, 1, tuple(encode_packet(ps[j]) for j in (2, 3)), True)
             tap.put(keys.robot_key(keys.DELIVERED, 1), protocol.encode(inbox))
             assert tap.wait_for(lambda t: any(m.tick == u and m.receiver == 1 for m in t.of(protocol.Inbox)), GUARD_S)
         finally:
-            tap.close()  # first: an unclosed Zenoh session keeps the test process alive
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
+            other.close()  # an unclosed Zenoh session keeps the test process alive
+            if pid is not None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
         rc, s, err = finish(run.p)
     assert rc == 0 and s is not None, err
     assert s["all_arrived"] and s["collisions"] == 0 and s["end"] == "arrived", s

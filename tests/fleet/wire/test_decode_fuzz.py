@@ -176,18 +176,17 @@ def test_a_wrong_typed_field_is_rejected_or_still_typed(name: str, data: st.Data
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_every_field_of_the_wrong_type_names_the_message_and_the_field(name: str) -> None:
+@settings(max_examples=5, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_every_field_of_the_wrong_type_names_the_message_and_the_field(name: str, data) -> None:
     cls = protocol.MESSAGES[name]
     hints = get_type_hints(cls)
+    example = data.draw(messages(name))
     for f in fields(cls):
         bad: Any = "x" if hints[f.name] is not str else 7
-        m = {**wire_map(_example(name)), f.name: bad}
+        m = {**wire_map(example), f.name: bad}
         with pytest.raises(protocol.MessageError, match=f"^{name}: field '{f.name}"):
             protocol.decode(msgpack.packb(m, use_bin_type=True))
-
-
-def _example(name: str) -> Any:
-    return messages(name).example()
 
 
 def test_the_tick_that_killed_the_fleet_is_a_named_rejection() -> None:
