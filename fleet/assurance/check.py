@@ -912,6 +912,7 @@ class CheckResult:
     violation_trace: list[Choice] = field(default_factory=list)
     goal_states: int = 0
     stuck_states: int = 0            # states from which no resolution reaches every goal
+    liveness: bool = True            # False: not computed (CheckOptions.liveness off, --no-liveness)
     stuck_trace: list[Choice] = field(default_factory=list)
     model: Model | None = None
     lookahead: bool = False          # the states counted are lookahead classes (quotient.py)
@@ -935,7 +936,7 @@ class CheckResult:
                 "step_calls": self.step_calls, "memo_hits": self.memo_hits, "complete": self.complete,
                 "violation": str(self.violation) if self.violation else None,
                 "trace_ticks": len(self.violation_trace) if self.violation else None,
-                "goal_states": self.goal_states, "stuck_states": self.stuck_states,
+                "goal_states": self.goal_states, "stuck_states": self.stuck_states if self.liveness else None,
                 "stuck_trace_ticks": len(self.stuck_trace) if self.stuck_states else None}
 
 
@@ -979,7 +980,7 @@ def check(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], 
     """
     model = Model(sc, opts)
     res = CheckResult(sc.name, len(sc.robots), opts.shield, opts.completeness, opts.max_late, opts.halts,
-                      opts.mutant, model=model, lookahead=opts.quotient)
+                      opts.mutant, model=model, lookahead=opts.quotient, liveness=opts.liveness)
     t0 = time.perf_counter()
     max_states, max_depth = opts.max_states, opts.max_depth
     quot = None
@@ -998,12 +999,14 @@ def check(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], 
         parent, depth = array("i", [-1]), array("i", [0])
         goal = bytearray([model.at_goal(init)])
         succ_off, succ = array("q", [0]), array("i")
+        keep_edges, edges = opts.liveness, 0  # safety only: the edge arrays are not kept
         transitions = 0
         sid, last = 0, 0.0
         while sid < len(keys_):
             d = depth[sid]
             if max_depth is not None and d >= max_depth:
-                succ_off.append(len(succ))
+                if keep_edges:
+                    succ_off.append(len(succ))
                 res.complete = False
                 sid += 1
                 continue
@@ -1031,8 +1034,10 @@ def check(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], 
                         depth.append(d + 1)
                         goal.append(at_goal)
                     out.add(nid)
-            succ.extend(out)
-            succ_off.append(len(succ))
+            edges += len(out)
+            if keep_edges:
+                succ.extend(out)
+                succ_off.append(len(succ))
             sid += 1
             if stop:
                 res.complete = False
@@ -1041,7 +1046,7 @@ def check(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], 
                 last = time.perf_counter()
                 progress(len(keys_), len(keys_) - sid, d)
     res.seconds = time.perf_counter() - t0
-    res.transitions, res.edges = transitions, len(succ)
+    res.transitions, res.edges = transitions, edges
     res.states, res.depth = len(keys_), max(depth)
     res.step_calls, res.memo_hits = model.step_calls, model.memo_hits
     res.goal_states = sum(goal)

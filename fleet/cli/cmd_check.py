@@ -56,6 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-states", type=int, default=2_000_000, metavar="N",
                    help="state bound per instance; exceeding it ends the search with status 1")
     p.add_argument("--max-depth", type=int, default=None, metavar="D", help="tick bound (status 1 if hit)")
+    p.add_argument("--no-liveness", action="store_true",
+                   help="safety only: keep no edge arrays and skip the liveness pass (less memory)")
     p.add_argument("--json", action="store_true", help="one JSON object per instance, then a total line")
     p.add_argument("--counterexample", metavar="FILE.mcap", help="write the shortest counterexample as MCAP")
     p.add_argument("--progress", action="store_true", help="progress on stderr even when not a TTY")
@@ -110,7 +112,8 @@ def _options(args: argparse.Namespace) -> CheckOptions:
     opts = CheckOptions(shield=args.shield, completeness=args.completeness, max_late=args.max_late,
                         halts=args.halts, max_halts=args.max_halts, rejoin=not args.no_rejoin,
                         mutant=args.mutant, max_states=args.max_states, max_depth=args.max_depth,
-                        reduce=not args.no_reduce, lookahead=not args.no_lookahead)
+                        reduce=not args.no_reduce, lookahead=not args.no_lookahead,
+                        liveness=not args.no_liveness)
     opts.validate()
     if args.max_depth is not None and args.max_depth < 1:
         raise UserError("--max-depth", "must be at least 1")
@@ -137,7 +140,8 @@ class _Progress:
 
 def _line(r: CheckResult) -> str:
     verdict = ("VIOLATION" if r.violation else "safe" if r.complete else "INCOMPLETE (bound hit)")
-    live = (f"  cannot-reach-goal states {r.stuck_states}" if r.complete and not r.violation else "")
+    live = ("" if not r.complete or r.violation else f"  cannot-reach-goal states {r.stuck_states}"
+            if r.liveness else "  liveness not computed (--no-liveness)")
     kind = " (lookahead classes)" if r.lookahead else ""
     return (f"{r.name}: {verdict}  states {r.states}{kind}  transitions {r.transitions}  edges {r.edges}  depth {r.depth}  "
             f"{r.seconds:.2f} s  {r.states_per_s:.0f} states/s  peak {r.peak_mib:.0f} MiB{live}")
@@ -178,12 +182,16 @@ def cmd_check(args: argparse.Namespace) -> int:
              "stuck_instances": sum(r.stuck_states > 0 for r in results),
              "stuck_states": sum(r.stuck_states for r in results),
              "peak_mib": round(max((r.peak_mib for r in results), default=0.0), 1), "exit": worst}
+    if args.no_liveness:
+        total["stuck_instances"] = total["stuck_states"] = None
     if args.json:
         print(json.dumps({"total": total}))
     else:
+        live = ("liveness not computed" if args.no_liveness
+                else f"instances with cannot-reach-goal states {total['stuck_instances']}")
         print(f"total: {total['instances']} instances, {total['states']} states, {total['transitions']} "
               f"transitions, {total['seconds']} s; violations {total['violations']}, incomplete "
-              f"{total['incomplete']}, instances with cannot-reach-goal states {total['stuck_instances']}")
+              f"{total['incomplete']}, {live}")
     if first_bad is not None:
         sc, r = first_bad
         if not args.json:

@@ -341,6 +341,21 @@ def test_cli_json(capsys):
         assert key in lines[0]
 
 
+def test_cli_no_liveness_is_the_same_safety_search_without_the_edges(capsys):
+    """--no-liveness (safety only, for big searches): the same graph counted, no edge arrays kept,
+    and liveness reported as not computed rather than as 0 stuck states."""
+    argv = ["check", "--scenario", "t-junction", "--robots", "3", "--shield", "beta", "--completeness", "strict",
+            "--json"]
+    assert cli.main(argv) == 0
+    full = json.loads(capsys.readouterr().out.splitlines()[0])
+    assert cli.main([*argv, "--no-liveness"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    safe, total = json.loads(lines[0]), json.loads(lines[1])["total"]
+    keys = ("states", "transitions", "edges", "depth", "goal_states", "complete", "violation")
+    assert {k: safe[k] for k in keys} == {k: full[k] for k in keys}
+    assert full["stuck_states"] == 5528 and safe["stuck_states"] is None and total["stuck_states"] is None
+
+
 def test_cli_counterexample_exit_3(tmp_path, capsys):
     path = tmp_path / "cx.mcap"
     rc = cli.main(["check", "--scenario", "2x3", "--mutant", "no-widening", "--counterexample", str(path)])
