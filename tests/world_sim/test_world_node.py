@@ -237,3 +237,25 @@ def test_a_silent_robots_deadline_fires_once_and_excuses_only_the_packets_not_se
     h.send(Alive("relay", False), at=2.4)  # nothing comes now: the deadline is the relay's comeback
     assert h.node.next_deadline() == 12.4 and h.of(protocol.Missed, h.send(Wake(), at=5.0)) == []
     assert h.node.next_deadline() == 12.4
+
+
+def test_alpha_goes_on_without_a_frozen_robots_digest_at_the_silent_deadline(world_node) -> None:
+    """Shield alpha, lock-step: tick 1 is delivered, but robot 2 (frozen) never sends its digest
+    for tick 2.  The world waits for it until ``command_timeout`` after tick 1 was executed, then
+    starts tick 2 without it (and concludes no cycle from that tick)."""
+    h = world_node("paper-n3", shield="alpha", command_timeout=2.0, stall_timeout=60.0)
+    h.go_live()
+    h.now = 0.1
+    h.decide(0)
+    h.all_delivered(0)
+    for i in h.sc.roster:
+        h.msg("DIGEST", protocol.Digest(1, i, 7), i)
+    h.now = 0.3
+    h.decide(1)  # tick 1 executed at 0.3
+    h.all_delivered(1)
+    for i in (1, 3):
+        h.msg("DIGEST", protocol.Digest(2, i, 7), i)
+    assert h.node.k == 2 and h.of(protocol.Tick)[-1].tick == 1 and h.node.next_deadline() == 2.3
+    assert h.send(Wake(), at=2.2) == [] and h.of(protocol.Tick)[-1].tick == 1
+    h.send(Wake(), at=2.3)
+    assert h.of(protocol.Tick)[-1].tick == 2 and not h.node.result.cycle

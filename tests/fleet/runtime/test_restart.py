@@ -378,7 +378,7 @@ def test_a_relay_killed_between_its_inboxes_and_its_delivery_leaves_unknown_know
     closes tick u blind: the world counts tick u's fates unknown, and robot 1's knowledge, which
     no Delivery records, is never taken for a violation."""
     with Run(tmp_path, "--restart", "on-failure", "--auth", "none", tap=FreezingTap, hold=True) as run:
-        tap, pid, other = run.tap, None, Tap(run.ep, run.prefix)
+        tap, pid, world, other = run.tap, None, None, Tap(run.ep, run.prefix)
         try:  # the fleet is up and waits for the tap's token: the first freeze is set before tick 0
             assert tap.wait_for(lambda t: {"world", "relay"} <= t.alive, GUARD_S), "the fleet never came up"
             pid = child(run.p, "lifeline netem ")
@@ -390,6 +390,9 @@ def test_a_relay_killed_between_its_inboxes_and_its_delivery_leaves_unknown_know
             assert tap.wait_for(lambda t: any(m.tick == u and m.receiver == 1 for m in t.of(protocol.Inbox)), GUARD_S)
         finally:
             other.close()  # an unclosed Zenoh session keeps the test process alive
+            if world is not None:  # a stopped world would keep a pending SIGTERM and outlive the test
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(world, signal.SIGCONT)
             if pid is not None:
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGKILL)
