@@ -212,13 +212,10 @@ def test_a_tick_period_for_a_lock_step_run_is_counted_and_dropped(world_node) ->
     assert h.node.bad.counts["tick period in lock-step"] == 1
 
 
-def test_a_silent_robots_deadline_fires_once_and_excuses_only_the_packets_not_seen(world_node) -> None:
-    """Lock-step, ``command_timeout`` after tick k was executed with its delivery not in: the world
-    tells the relay to go on without the packets it has not seen (``Missed``, once) and stops
-    waiting for the digests of k + 1; the deadline is then not returned again, so a driver never
-    polls on a passed one (found in review: with the relay gone it was returned for ever, and
-    the world process spun)."""
-    h = world_node("paper-n3", shield="alpha", command_timeout=2.0, comeback_s=10.0, stall_timeout=60.0)
+def alpha_with_tick_1_executed_at_0_3(world_node, **clock):
+    """A lock-step alpha world (2 s command timeout) with tick 0 delivered, every digest of tick 1
+    in, and tick 1 executed at 0.3."""
+    h = world_node("paper-n3", shield="alpha", command_timeout=2.0, stall_timeout=60.0, **clock)
     h.go_live()
     h.now = 0.1
     h.decide(0)
@@ -226,7 +223,17 @@ def test_a_silent_robots_deadline_fires_once_and_excuses_only_the_packets_not_se
     for i in h.sc.roster:
         h.msg("DIGEST", protocol.Digest(1, i, 7), i)
     h.now = 0.3
-    h.decide(1)  # tick 1 executed at 0.3
+    h.decide(1)
+    return h
+
+
+def test_a_silent_robots_deadline_fires_once_and_excuses_only_the_packets_not_seen(world_node) -> None:
+    """Lock-step, ``command_timeout`` after tick k was executed with its delivery not in: the world
+    tells the relay to go on without the packets it has not seen (``Missed``, once) and stops
+    waiting for the digests of k + 1; the deadline is then not returned again, so a driver never
+    polls on a passed one (found in review: with the relay gone it was returned for ever, and
+    the world process spun)."""
+    h = alpha_with_tick_1_executed_at_0_3(world_node, comeback_s=10.0)
     for i in (1, 3):  # robot 2 froze after its command: no packet of tick 1
         h.send_packet(h.packet(i, 1, cell=h.node.states[i][0]))
     assert h.node.next_deadline() == 2.3
@@ -243,15 +250,7 @@ def test_alpha_goes_on_without_a_frozen_robots_digest_at_the_silent_deadline(wor
     """Shield alpha, lock-step: tick 1 is delivered, but robot 2 (frozen) never sends its digest
     for tick 2.  The world waits for it until ``command_timeout`` after tick 1 was executed, then
     starts tick 2 without it (and concludes no cycle from that tick)."""
-    h = world_node("paper-n3", shield="alpha", command_timeout=2.0, stall_timeout=60.0)
-    h.go_live()
-    h.now = 0.1
-    h.decide(0)
-    h.all_delivered(0)
-    for i in h.sc.roster:
-        h.msg("DIGEST", protocol.Digest(1, i, 7), i)
-    h.now = 0.3
-    h.decide(1)  # tick 1 executed at 0.3
+    h = alpha_with_tick_1_executed_at_0_3(world_node)
     h.all_delivered(1)
     for i in (1, 3):
         h.msg("DIGEST", protocol.Digest(2, i, 7), i)
