@@ -295,17 +295,16 @@ class WorldNode:
         robots to rejoin, or of a vanished recorder's comeback (the earliest)."""
         if self.phase is WorldPhase.COLLECTING_COMMANDS and self.clock.command_timeout is not None:
             return self.t_tick + self.clock.command_timeout
-        silent = self.t_executed + self.clock.command_timeout \
-            if self.clock.command_timeout is not None and self._silent_wait() else None
-        if self.phase is WorldPhase.LAST_DELIVERY:
-            return silent
-        if self.phase is not WorldPhase.WAITING_FOR_DELIVERY:
+        if self.phase not in (WorldPhase.WAITING_FOR_DELIVERY, WorldPhase.LAST_DELIVERY):
             return None
-        due = [] if silent is None else [silent]
-        if self.parked_since is not None:
-            due.append(self.parked_since + self.clock.rejoin_wait)
-        if self.recorder_gone is not None:
-            due.append(self.recorder_gone + self.clock.comeback_s)
+        due = []
+        if self.clock.command_timeout is not None and self._silent_wait():
+            due.append(self.t_executed + self.clock.command_timeout)
+        if self.phase is WorldPhase.WAITING_FOR_DELIVERY:
+            if self.parked_since is not None:
+                due.append(self.parked_since + self.clock.rejoin_wait)
+            if self.recorder_gone is not None:
+                due.append(self.recorder_gone + self.clock.comeback_s)
         return min(due, default=None)
 
     def _silent_wait(self) -> bool:

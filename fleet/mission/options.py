@@ -153,7 +153,7 @@ def check_faults(halts: tuple, rejoins: tuple, freezes: tuple = (), halt_after: 
         if last_halt is not None and not any(r.robot == f.robot and last_halt < r.tick <= f.tick for r in rejoins):
             raise UserError("--freeze", f"robot {f.robot} freezes at tick {f.tick}, but it is halted from "
                                         f"tick {last_halt} on (no --rejoin between)")
-        k_h = f.tick + getattr(f, "after_command", False) + halt_after
+        k_h = f.tick + f.after_command + halt_after
         if not any(h.robot == f.robot and f.tick <= h.tick <= k_h for h in halts):
             implied.append(_fault(f.robot, k_h))
     down: dict[int, int] = {}
