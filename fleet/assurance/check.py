@@ -917,6 +917,9 @@ class CheckResult:
     model: Model | None = None
     lookahead: bool = False          # the states counted are lookahead classes (quotient.py)
     tables: dict[str, int] = field(default_factory=dict)
+    method: str = "explicit"         # "pairwise": the compositional proof of pairwise.py
+    pair_classes: dict[str, int] | None = None   # pairwise: classes per pair of robots
+    abstract_violation: str | None = None        # pairwise: a violating pair transition found
 
     @property
     def states_per_s(self) -> float:
@@ -937,7 +940,9 @@ class CheckResult:
                 "violation": str(self.violation) if self.violation else None,
                 "trace_ticks": len(self.violation_trace) if self.violation else None,
                 "goal_states": self.goal_states, "stuck_states": self.stuck_states if self.liveness else None,
-                "stuck_trace_ticks": len(self.stuck_trace) if self.stuck_states else None}
+                "stuck_trace_ticks": len(self.stuck_trace) if self.stuck_states else None,
+                "method": self.method, "pair_classes": self.pair_classes,
+                "abstract_violation": self.abstract_violation}
 
 
 def peak_rss_mib() -> float:

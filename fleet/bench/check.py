@@ -9,7 +9,9 @@ the per-map caches):
 * ``lookahead``: the default search, lookahead classes with the factored deliveries;
 * ``unfactored``: the same classes with the factored deliveries off (``CheckOptions(factored=False)``:
   every link-fate combination is joined; the same graph);
-* ``canonical``: the canonical-state search (``CheckOptions(lookahead=False)``), the baseline.
+* ``canonical``: the canonical-state search (``CheckOptions(lookahead=False)``), the baseline;
+* ``pairwise`` (three-robot instances only): the compositional proof of
+  :func:`fleet.assurance.pairwise.check_pairwise` (its states are pair classes; safety only).
 
 Per instance and variant: states (classes for the lookahead variants), transitions, edges, depth,
 seconds (the checker's own wall time, :attr:`CheckResult.seconds`: the search, not the liveness
@@ -24,8 +26,10 @@ Checks (each failure is an error line on stderr and exit 1: it means a bug in th
 variants agree on the verdict (safe / violation / cut by ``--max-states``; when every variant is
 complete, also on whether some state cannot reach the goal, and a violation's shortest trace has
 one length), and the two lookahead variants, when both complete, agree exactly on states,
-transitions, edges, depth, goal and stuck counts.  Exit 3 when they agree that a violation is
-reachable, else 0.  Nothing here asserts a speed.
+transitions, edges, depth, goal and stuck counts.  The pairwise proof must never say safe where a
+search finds a violation (its verdict "proved" counts as safe; a violating pair transition, as
+inconclusive).  Exit 3 when they agree that a violation is reachable, else 0.  Nothing here
+asserts a speed.
 """
 from __future__ import annotations
 
@@ -44,6 +48,7 @@ from fleet.assurance.check import (
     check,
     suite_scenario,
 )
+from fleet.assurance.pairwise import check_pairwise
 from fleet.bench.common import machine, peak_rss_mb, reset_peak
 from fleet.wire.errors import UserError
 
@@ -53,8 +58,10 @@ VARIANTS: dict[str, dict] = {
     "lookahead": {},
     "unfactored": {"factored": False},
     "canonical": {"lookahead": False},
+    "pairwise": {},
 }
 BASELINE = "canonical"
+PAIRWISE = "pairwise"  # run on three-robot instances only
 EXACT = ("states", "transitions", "edges", "depth", "goal_states", "stuck_states")
 
 
@@ -107,7 +114,7 @@ def parse_instances(text: str) -> list[Instance]:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("check", help="fleet check's searches: lookahead, unfactored, canonical states")
+    p = sub.add_parser("check", help="fleet check's searches: lookahead, unfactored, canonical states, pairwise")
     p.add_argument("--instances", default=INSTANCES, metavar="NAME:N:SHIELD:RULE,...",
                    help=f"suite instances (default {INSTANCES})")
     p.add_argument("--repeat", type=int, default=3, help="runs per instance and variant (the best is reported)")
@@ -124,7 +131,7 @@ def run_once(inst: Instance, variant: str, max_states: int, live=None) -> dict:
                         **VARIANTS[variant])
     gc.collect()
     has_peak = reset_peak()
-    res = check(sc, opts, progress=live)
+    res = (check_pairwise if variant == PAIRWISE else check)(sc, opts, progress=live)
     peak = round(peak_rss_mb(), 1) if has_peak else None
     s = res.summary()
     secs = res.seconds  # unrounded: a tiny search takes well under a millisecond
@@ -134,14 +141,19 @@ def run_once(inst: Instance, variant: str, max_states: int, live=None) -> dict:
             "seconds": secs, "peak_mib": peak, "complete": s["complete"],
             "violation": s["violation"], "trace_ticks": s["trace_ticks"],
             "goal_states": s["goal_states"], "stuck_states": s["stuck_states"], "step_calls": s["step_calls"],
+            "abstract_violation": s["abstract_violation"],
             "exit_status": 3 if s["violation"] else (0 if s["complete"] else 1)}
 
 
 def verdict(r: dict) -> str:
+    if r.get("abstract_violation"):
+        return "a violating pair transition (inconclusive)"
     if r["violation"]:
         return f"violation ({r['trace_ticks']} ticks)"
     if not r["complete"]:
         return f"cut at {r['states']:,} states"
+    if r["stuck_states"] is None:
+        return "safe (no liveness)"
     return f"safe, {r['stuck_states']:,} cannot reach goal" if r["stuck_states"] else "safe"
 
 
@@ -177,7 +189,7 @@ def disagreements(inst: Instance, runs: dict[str, list[dict]]) -> list[str]:
     if statuses == {3} and len({r["trace_ticks"] for _, r in flat}) > 1:
         errs.append(f"{inst.label}: shortest violation traces differ: "
                     + ", ".join(f"{v} {rs[0]['trace_ticks']} ticks" for v, rs in runs.items()))
-    if statuses == {0} and len({r["stuck_states"] > 0 for _, r in flat}) > 1:
+    if statuses == {0} and len({r["stuck_states"] > 0 for _, r in flat if r["stuck_states"] is not None}) > 1:
         errs.append(f"{inst.label}: liveness differs: " + ", ".join(f"{v} {verdict(rs[0])}" for v, rs in runs.items()))
     a, b = runs["lookahead"][0], runs["unfactored"][0]
     if a["complete"] and b["complete"]:
@@ -218,11 +230,12 @@ def cmd_bench_check(args: argparse.Namespace) -> int:
         raise UserError("--max-states", "must be at least 1")
     load0 = _load()
     t0 = time.perf_counter()
-    names = list(VARIANTS)
-    total, done = len(insts) * len(names) * args.repeat, 0
+    variants = {i.label: [v for v in VARIANTS if v != PAIRWISE or i.robots == 3] for i in insts}
+    total, done = sum(len(v) for v in variants.values()) * args.repeat, 0
     rows, errors = [], []
     pre = "\r\033[K" if sys.stderr.isatty() else ""  # clears the in-place line of _live
     for inst in insts:
+        names = variants[inst.label]
         runs: dict[str, list[dict]] = {v: [] for v in names}
         for rep in range(args.repeat):
             for v in names[rep % len(names):] + names[:rep % len(names)]:  # interleaved, rotated

@@ -27,6 +27,7 @@ from fleet.assurance.check import (
     suite_scenario,
     write_counterexample,
 )
+from fleet.assurance.pairwise import prove
 from fleet.mission.scenario import Scenario, load_map_file, load_scenario, resolve_mapf_file
 from fleet.wire.errors import UserError
 from robot_agent.grid import GridMap
@@ -58,6 +59,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-depth", type=int, default=None, metavar="D", help="tick bound (status 1 if hit)")
     p.add_argument("--no-liveness", action="store_true",
                    help="safety only: keep no edge arrays and skip the liveness pass (less memory)")
+    p.add_argument("--pairwise", action="store_true",
+                   help="three robots: prove safety compositionally, per pair of robots (an over-approximation; "
+                        "no liveness); two-robot instances keep the exact search")
     p.add_argument("--json", action="store_true", help="one JSON object per instance, then a total line")
     p.add_argument("--counterexample", metavar="FILE.mcap", help="write the shortest counterexample as MCAP")
     p.add_argument("--progress", action="store_true", help="progress on stderr even when not a TTY")
@@ -117,6 +121,15 @@ def _options(args: argparse.Namespace) -> CheckOptions:
     opts.validate()
     if args.max_depth is not None and args.max_depth < 1:
         raise UserError("--max-depth", "must be at least 1")
+    if args.pairwise:
+        if args.max_late:
+            raise UserError("--max-late", "--pairwise supports only --max-late 0")
+        if args.halts:
+            raise UserError("--halts", "not supported with --pairwise")
+        if args.max_depth is not None:
+            raise UserError("--max-depth", "not supported with --pairwise (a fixpoint, not a search by ticks)")
+        if args.robots == 2:
+            raise UserError("--robots", "--pairwise checks three robots (two robots: the exact search)")
     return opts
 
 
@@ -139,12 +152,36 @@ class _Progress:
 
 
 def _line(r: CheckResult) -> str:
+    if r.method == "pairwise":
+        return _pairwise_line(r)
     verdict = ("VIOLATION" if r.violation else "safe" if r.complete else "INCOMPLETE (bound hit)")
     live = ("" if not r.complete or r.violation else f"  cannot-reach-goal states {r.stuck_states}"
-            if r.liveness else "  liveness not computed (--no-liveness)")
+            if r.liveness else "  liveness not computed")
     kind = " (lookahead classes)" if r.lookahead else ""
+    if r.abstract_violation:
+        kind += f" (explicit search after the pairwise over-approximation found {r.abstract_violation})"
     return (f"{r.name}: {verdict}  states {r.states}{kind}  transitions {r.transitions}  edges {r.edges}  depth {r.depth}  "
             f"{r.seconds:.2f} s  {r.states_per_s:.0f} states/s  peak {r.peak_mib:.0f} MiB{live}")
+
+
+def _pairwise_line(r: CheckResult) -> str:
+    if r.abstract_violation:
+        verdict = f"INCONCLUSIVE (a violating pair transition, {r.abstract_violation}, not reached exactly)"
+    else:
+        verdict = "safe (pairwise proof)" if r.complete else "INCOMPLETE (bound hit)"
+    pairs = "  ".join(f"{k} {v}" for k, v in (r.pair_classes or {}).items())
+    return (f"{r.name}: {verdict}  pair classes {r.states} ({pairs})  parts {r.tables.get('parts', 0)}  "
+            f"expansions {r.edges}  transitions {r.transitions}  depth {r.depth}  {r.seconds:.2f} s  "
+            f"peak {r.peak_mib:.0f} MiB  liveness not computed (--pairwise)")
+
+
+def _run(sc: Scenario, opts: CheckOptions, pairwise: bool, bar: "_Progress") -> CheckResult:
+    try:
+        if pairwise and len(sc.robots) == 3:
+            return prove(sc, opts, progress=bar)
+        return check(sc, opts, progress=bar)
+    finally:
+        bar.close()
 
 
 def cmd_check(args: argparse.Namespace) -> int:
@@ -157,10 +194,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     first_bad: tuple[Scenario, CheckResult] | None = None
     quiet = len(instances) > 20 and not args.json
     for sc in instances:
-        try:
-            r = check(sc, opts, progress=bar)
-        finally:
-            bar.close()
+        r = _run(sc, opts, args.pairwise, bar)
         results.append(r)
         worst = max(worst, r.exit_status)
         if r.violation and first_bad is None:
@@ -181,14 +215,20 @@ def cmd_check(args: argparse.Namespace) -> int:
              "incomplete": sum(not r.complete and r.violation is None for r in results),
              "stuck_instances": sum(r.stuck_states > 0 for r in results),
              "stuck_states": sum(r.stuck_states for r in results),
+             "liveness_not_computed": sum(not r.liveness for r in results),
+             "pairwise_proofs": sum(r.method == "pairwise" and r.complete for r in results),
              "peak_mib": round(max((r.peak_mib for r in results), default=0.0), 1), "exit": worst}
     if args.no_liveness:
         total["stuck_instances"] = total["stuck_states"] = None
     if args.json:
         print(json.dumps({"total": total}))
     else:
+        unknown = total["liveness_not_computed"]
         live = ("liveness not computed" if args.no_liveness
-                else f"instances with cannot-reach-goal states {total['stuck_instances']}")
+                else f"instances with cannot-reach-goal states {total['stuck_instances']}"
+                + (f" (liveness not computed on {unknown})" if unknown else ""))
+        if total["pairwise_proofs"]:
+            live += f"; proved pairwise: {total['pairwise_proofs']}"
         print(f"total: {total['instances']} instances, {total['states']} states, {total['transitions']} "
               f"transitions, {total['seconds']} s; violations {total['violations']}, incomplete "
               f"{total['incomplete']}, {live}")

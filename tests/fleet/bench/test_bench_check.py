@@ -26,21 +26,41 @@ def test_json_of_one_tiny_instance(capsys) -> None:
     (row,) = doc["instances"]
     assert (row["instance"], row["shield"], row["completeness"], row["agree"]) == ("2x2-n2", "alpha", "strict", True)
     v = row["variants"]
-    assert set(v) == set(VARIANTS) == {"lookahead", "unfactored", "canonical"}
+    assert set(v) == {"lookahead", "unfactored", "canonical"}  # pairwise: three robots only
+    assert set(VARIANTS) == set(v) | {"pairwise"}
     assert all(v["lookahead"][k] == v["unfactored"][k] for k in COUNTS)
     assert (v["lookahead"]["states"], v["canonical"]["states"]) == (191, 528)  # pinned in tests/fleet/assurance
     for x in v.values():
         assert x["complete"] and x["verdict"] == "safe" and x["exit_status"] == 0
         assert x["speedup"] > 0 and x["states_per_s"] > 0 and len(x["seconds_all"]) == 1
     assert v[BASELINE]["speedup"] == 1.0
-    assert out.err.count("\n") == len(VARIANTS)  # one progress line per finished run
+    assert out.err.count("\n") == len(v)  # one progress line per finished run
 
 
 def test_table_and_machine_line(capsys) -> None:
     assert main(["bench", "check", "--instances", "2x3:2:alpha:reach", "--repeat", "1"]) == 0
     out = capsys.readouterr().out
-    assert out.count("| 2x3-n2 | alpha | reach |") == len(VARIANTS)
+    assert out.count("| 2x3-n2 | alpha | reach |") == len(VARIANTS) - 1
     assert "Command: `fleet bench check --instances 2x3:2:alpha:reach --repeat 1" in out and "Python" in out
+
+
+def test_three_robots_add_the_pairwise_proof(capsys) -> None:
+    assert main(["bench", "check", "--instances", "t-junction:3:alpha:reach", "--repeat", "1", "--json"]) == 0
+    (row,) = json.loads(capsys.readouterr().out)["instances"]
+    v = row["variants"]
+    assert set(v) == set(VARIANTS) and row["agree"]
+    assert v["pairwise"]["states"] == 1446 + 1318 + 1220 and v["pairwise"]["verdict"] == "safe (no liveness)"
+    assert v["lookahead"]["states"] == 19_646 and v["pairwise"]["speedup"] > 0
+
+
+def test_a_pairwise_proof_of_a_violated_instance_is_an_error() -> None:
+    inst = Instance("2x2", 3, "beta", "reach")
+    viol = _run(violation="collision", trace_ticks=4, exit_status=3, complete=False)
+    runs = {"lookahead": [viol], "unfactored": [viol], "canonical": [viol],
+            "pairwise": [_run(stuck_states=None)]}
+    assert any("verdicts differ" in e for e in disagreements(inst, runs))
+    runs["pairwise"] = [_run(abstract_violation="MR1-MR2", complete=False, exit_status=1)]
+    assert disagreements(inst, runs) == []
 
 
 def _run(**kw) -> dict:
