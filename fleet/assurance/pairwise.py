@@ -309,7 +309,12 @@ class Pairwise:
         return []
 
     def run(self, key0: int, progress: Callable[[int, int, int], None] | None = None) -> None:
-        """The fixpoint from the initial class ``key0`` (stops at the first violation)."""
+        """The fixpoint from the initial class ``key0`` (stops at the first violation).
+
+        Depths are discovery depths: a class first found through a third packet scheduled late
+        can have a shorter path, so a depth is an upper bound on the tick it is first reached."""
+        if key0 & M32 != self.q._empty:  # pragma: no cover - --max-late 0: nothing left in flight
+            raise ValueError("pairwise: packets left in flight in the initial class")
         parts0 = [(key0 >> sh) & M32 for sh in self.q._sh]
         for pair in self.pairs:
             self.add(pair, parts0[pair[0]], parts0[pair[1]], 0)
@@ -352,6 +357,8 @@ def check_pairwise(sc: Scenario, opts: CheckOptions, progress: Callable[[int, in
                       opts.mutant, liveness=False, method="pairwise")
     res.seconds = time.perf_counter() - t0
     res.pair_classes = {f"MR{model.roster[a]}-MR{model.roster[b]}": len(c) for (a, b), c in pw.cls.items()}
+    # transitions: the pair expansions' resolutions (the third robot's multiplicities are not
+    # counted, so not comparable with the explicit search's); edges: the expansions
     res.states, res.transitions, res.edges = pw.count, pw.transitions, pw.expansions
     res.depth = max((-1 - t[0] for c in pw.cls.values() for t in c.values()), default=0)
     res.step_calls, res.memo_hits = model.step_calls, model.memo_hits
