@@ -200,9 +200,6 @@ class Pairwise:
         else:
             lst.append(q)
 
-    def states(self) -> int:
-        return self.count
-
     def depth(self, pair: tuple[int, int], key: int) -> int:
         """The tick at which pair class ``key`` was first found (its discovery depth)."""
         return -1 - self.cls[pair][key][0]
