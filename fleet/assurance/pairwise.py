@@ -332,16 +332,21 @@ class Pairwise:
                 progress(self.count, len(self.work), self.depth(pair, key))
 
 
+def validate_pairwise(opts: CheckOptions) -> None:
+    """The options the pairwise proof supports (the quotient's: nothing late, no halts)."""
+    if opts.max_late:
+        raise UserError("--max-late", "--pairwise supports only --max-late 0")
+    if opts.halts:
+        raise UserError("--halts", "not supported with --pairwise")
+
+
 def check_pairwise(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None
                    ) -> CheckResult:
     """The pairwise fixpoint of three robots on ``sc`` under ``opts``: ``complete`` and no
     ``abstract_violation`` is a proof that no reachable transition violates an invariant."""
     if len(sc.robots) != 3:
         raise UserError("--robots", f"--pairwise checks three robots, got {len(sc.robots)}")
-    if opts.max_late:
-        raise UserError("--max-late", "--pairwise supports only --max-late 0")
-    if opts.halts:
-        raise UserError("--halts", "not supported with --pairwise")
+    validate_pairwise(opts)
     t0 = time.perf_counter()
     with ExitStack() as stack:
         for p in mutant_patches(opts.mutant):
@@ -384,4 +389,4 @@ def prove(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], 
     return res
 
 
-__all__ = ["Pairwise", "AbstractViolation", "check_pairwise", "prove"]
+__all__ = ["Pairwise", "AbstractViolation", "check_pairwise", "prove", "validate_pairwise"]

@@ -27,7 +27,7 @@ from fleet.assurance.check import (
     suite_scenario,
     write_counterexample,
 )
-from fleet.assurance.pairwise import prove
+from fleet.assurance.pairwise import prove, validate_pairwise
 from fleet.mission.scenario import Scenario, load_map_file, load_scenario, resolve_mapf_file
 from fleet.wire.errors import UserError
 from robot_agent.grid import GridMap
@@ -122,10 +122,7 @@ def _options(args: argparse.Namespace) -> CheckOptions:
     if args.max_depth is not None and args.max_depth < 1:
         raise UserError("--max-depth", "must be at least 1")
     if args.pairwise:
-        if args.max_late:
-            raise UserError("--max-late", "--pairwise supports only --max-late 0")
-        if args.halts:
-            raise UserError("--halts", "not supported with --pairwise")
+        validate_pairwise(opts)
         if args.max_depth is not None:
             raise UserError("--max-depth", "not supported with --pairwise (a fixpoint, not a search by ticks)")
         if args.robots == 2:
