@@ -54,6 +54,7 @@ from robot_agent.step import ALPHA, BETA, RobotState, StepResult, step
 
 BASE = 1_000_000          # the tick of the frame every canonical state is expanded in
 LOW, HIGH = 0.0, 0.999999  # the scripted draws: below / above every threshold in (0, 1)
+TIMEOUT = -1.0             # merge_timers: a script's first entry when the merged yield timer expires
 DROP = -1                  # a link fate: the packet is lost (else the late offset 0..K)
 
 # ---------------------------------------------------------------------------------------------
@@ -138,6 +139,7 @@ class CheckOptions:
     reduce: bool = True           # reach: the union age cap and dead packet fields (docs/assurance.md)
     lookahead: bool = True        # search the one-tick lookahead classes (quotient.py; not with halts)
     factored: bool = True         # lookahead: the factored deliveries (Quotient._deliveries; same graph)
+    merge_timers: bool = False    # safety only: one state for a yield timer of 1..yield_hold-1 (an over-approximation)
 
     @property
     def quotient(self) -> bool:
@@ -411,6 +413,8 @@ class Model:
     def _rid(self, st: RobotState | None, k: int, halted: dict[int, int]) -> int:
         if st is None:
             return 0
+        if self.opts.merge_timers and st.yielding and st.aside_ticks >= 1:
+            st = replace(st, aside_ticks=1)  # the merged yield timer (see _branches)
         mem = tuple((s, self._cpacket(p, k, halted)) for s, p in st.memory)
         return self._rs.add(replace(st, tick=0, seq=0, memory=mem))
 
@@ -533,7 +537,24 @@ class Model:
     # ----- one tick -----
     def _branches(self, i: int, st: RobotState, got: list[Packet], sensed, news: TickNews
                   ) -> list[tuple[tuple[float, ...], StepResult]]:
-        """Every branch of robot i's draws, (script, result), in DFS order on the number of draws."""
+        """Every branch of robot i's draws, (script, result), in DFS order on the number of draws.
+
+        With ``merge_timers`` a yielding robot's timer of 1 stands for every value 1..h-1 (h =
+        ``yield_hold``), and its branches are the union of theirs: those of timer 1 (the yield
+        goes on; the timer becomes 2..h-1, merged to 1 again) and, with script prefix
+        ``TIMEOUT``, those of timer h-1 (it expires).  ``step()`` reads ``aside_ticks`` only as
+        ``aside_ticks < h`` (robot_agent.step._wanted: true for every value held) and
+        ``aside_ticks + 1 >= h`` (_resync_state), so timers 1..h-2 behave like 1.  The merged
+        model over-approximates the robot (a timer may expire one tick after the yield began):
+        safety only, docs/assurance.md "Merged yield timers"."""
+        out = self._draws(i, st, got, sensed, news)
+        hold = self.cfgs[i].yield_hold
+        if self.opts.merge_timers and st.yielding and st.aside_ticks == 1 and hold > 2:
+            out += [((TIMEOUT,) + s, r) for s, r in self._draws(i, replace(st, aside_ticks=hold - 1), got, sensed, news)]
+        return out
+
+    def _draws(self, i: int, st: RobotState, got: list[Packet], sensed, news: TickNews
+               ) -> list[tuple[tuple[float, ...], StepResult]]:
         out, stack, seen = [], [()], set()
         while stack:
             script = stack.pop()
@@ -982,10 +1003,36 @@ def check(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], 
     States are numbered in BFS order (so the queue is the range of ids, and depth is monotone
     in the id); per state the search keeps its canonical key (an int), its parent and depth in
     int arrays, whether it is a goal state, and its distinct successors in one flat int array.
+
+    With ``merge_timers`` (``--merge-timers``) the search runs on the merged yield timers
+    (:meth:`Model._branches`), safety only; a violation found there may be spurious, so the
+    exact search (same bounds) decides: its result with the real shortest counterexample, or
+    its verdict if it completes; otherwise the merged result, inconclusive (exit 1, never 0).
     """
+    res = _search(sc, opts, progress)
+    if not (opts.merge_timers and res.violation is not None):
+        return res
+    exact = _search(sc, replace(opts, merge_timers=False, liveness=False), progress)
+    exact.method = "merged timers, then explicit"
+    exact.abstract_violation = f"{res.violation} (merged timers)"
+    if exact.violation is not None or exact.complete:
+        return exact
+    res.abstract_violation, res.violation = exact.abstract_violation, None
+    res.complete = False
+    res.seconds += exact.seconds
+    res.peak_mib = max(res.peak_mib, exact.peak_mib)
+    return res
+
+
+def _search(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None
+            ) -> CheckResult:
+    """:func:`check`'s breadth-first search, in the model ``opts`` names."""
     model = Model(sc, opts)
+    merged = opts.merge_timers  # an over-approximation: no liveness, no concrete traces
     res = CheckResult(sc.name, len(sc.robots), opts.shield, opts.completeness, opts.max_late, opts.halts,
-                      opts.mutant, model=model, lookahead=opts.quotient, liveness=opts.liveness)
+                      opts.mutant, model=model, lookahead=opts.quotient, liveness=opts.liveness and not merged)
+    if merged:
+        res.method = "merged timers"
     t0 = time.perf_counter()
     max_states, max_depth = opts.max_states, opts.max_depth
     quot = None
@@ -1004,7 +1051,7 @@ def check(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], 
         parent, depth = array("i", [-1]), array("i", [0])
         goal = bytearray([model.at_goal(init)])
         succ_off, succ = array("q", [0]), array("i")
-        keep_edges, edges = opts.liveness, 0  # safety only: the edge arrays are not kept
+        keep_edges, edges = res.liveness, 0  # safety only: the edge arrays are not kept
         transitions = 0
         sid, last = 0, 0.0
         while sid < len(keys_):
@@ -1020,8 +1067,8 @@ def check(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], 
             for base, plist, mult, viols, at_goal, meta in space.groups(keys_[sid]):
                 transitions += mult * len(plist)
                 if viols and res.violation is None:
-                    res.violation = viols[0]
-                    res.violation_trace = _trace(model, keys_, parent, sid, quot, violation=True)
+                    res.violation = replace(viols[0], tick=d) if merged else viols[0]  # merged: no trace
+                    res.violation_trace = [] if merged else _trace(model, keys_, parent, sid, quot, violation=True)
                     if opts.stop_at_violation:
                         stop = True
                         break
@@ -1055,10 +1102,10 @@ def check(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], 
     res.states, res.depth = len(keys_), max(depth)
     res.step_calls, res.memo_hits = model.step_calls, model.memo_hits
     res.goal_states = sum(goal)
-    if res.violation is not None:  # the search ran in the BASE frame: report absolute ticks
+    if res.violation is not None and not merged:  # the search ran in the BASE frame: report absolute ticks
         last_o = replay_trace(sc, opts, res.violation_trace)[-1]
         res.violation = last_o.violations[0] if last_o.violations else res.violation
-    if opts.liveness and res.violation is None and res.complete:
+    if res.liveness and res.violation is None and res.complete:
         with ExitStack() as stack:  # the stuck trace is re-derived with the same step()
             for p in mutant_patches(opts.mutant):
                 stack.enter_context(p)

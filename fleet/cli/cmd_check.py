@@ -62,6 +62,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pairwise", action="store_true",
                    help="three robots: prove safety compositionally, per pair of robots (an over-approximation; "
                         "no liveness); two-robot instances keep the exact search")
+    p.add_argument("--merge-timers", action="store_true",
+                   help="safety only: one state for a yield timer of 1..yield_hold-1, which may then expire at "
+                        "any tick (an over-approximation: a violation found is re-checked exactly)")
     p.add_argument("--json", action="store_true", help="one JSON object per instance, then a total line")
     p.add_argument("--counterexample", metavar="FILE.mcap", help="write the shortest counterexample as MCAP")
     p.add_argument("--progress", action="store_true", help="progress on stderr even when not a TTY")
@@ -117,7 +120,7 @@ def _options(args: argparse.Namespace) -> CheckOptions:
                         halts=args.halts, max_halts=args.max_halts, rejoin=not args.no_rejoin,
                         mutant=args.mutant, max_states=args.max_states, max_depth=args.max_depth,
                         reduce=not args.no_reduce, lookahead=not args.no_lookahead,
-                        liveness=not args.no_liveness)
+                        liveness=not args.no_liveness, merge_timers=args.merge_timers)
     opts.validate()
     if args.max_depth is not None and args.max_depth < 1:
         raise UserError("--max-depth", "must be at least 1")
@@ -155,8 +158,13 @@ def _line(r: CheckResult) -> str:
     live = ("" if not r.complete or r.violation else f"  cannot-reach-goal states {r.stuck_states}"
             if r.liveness else "  liveness not computed")
     kind = " (lookahead classes)" if r.lookahead else ""
-    if r.abstract_violation:
-        kind += f" (explicit search after the pairwise over-approximation found {r.abstract_violation})"
+    if r.method == "merged timers":
+        kind += " (merged yield timers: safety only)"
+        if r.abstract_violation:
+            verdict = f"INCONCLUSIVE (merged timers found {r.abstract_violation}; the exact search was cut)"
+    elif r.abstract_violation:
+        over = "merged-timer" if r.method.startswith("merged") else "pairwise"
+        kind += f" (explicit search after the {over} over-approximation found {r.abstract_violation})"
     return (f"{r.name}: {verdict}  states {r.states}{kind}  transitions {r.transitions}  edges {r.edges}  depth {r.depth}  "
             f"{r.seconds:.2f} s  {r.states_per_s:.0f} states/s  peak {r.peak_mib:.0f} MiB{live}")
 
