@@ -12,6 +12,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from fleet.assurance.check import (
@@ -239,11 +240,12 @@ def cmd_check(args: argparse.Namespace) -> int:
               f"{total['incomplete']}, {live}")
     if first_bad is not None:
         sc, r = first_bad
+        concrete = replace(opts, merge_timers=False)  # every trace is concrete (merged: the exact re-check's)
         if not args.json:
             print(f"shortest counterexample ({len(r.violation_trace)} ticks) on {sc.name}: {r.violation}")
-            print("\n".join(format_trace(sc, opts, r.violation_trace)))
+            print("\n".join(format_trace(sc, concrete, r.violation_trace)))
         if args.counterexample:
-            write_counterexample(args.counterexample, sc, opts, r.violation_trace, r.summary())
+            write_counterexample(args.counterexample, sc, concrete, r.violation_trace, r.summary())
             if not args.json:
                 print(f"counterexample written to {Path(args.counterexample)}")
     elif args.counterexample and not args.json:
