@@ -941,6 +941,7 @@ class CheckResult:
     method: str = "explicit"         # "pairwise": the compositional proof of pairwise.py
     pair_classes: dict[str, int] | None = None   # pairwise: classes per pair of robots
     abstract_violation: str | None = None        # pairwise: a violating pair transition found
+    merged_timers: bool = False      # the model merged the yield timers (CheckOptions.merge_timers)
 
     @property
     def states_per_s(self) -> float:
@@ -963,7 +964,7 @@ class CheckResult:
                 "goal_states": self.goal_states, "stuck_states": self.stuck_states if self.liveness else None,
                 "stuck_trace_ticks": len(self.stuck_trace) if self.stuck_states else None,
                 "method": self.method, "pair_classes": self.pair_classes,
-                "abstract_violation": self.abstract_violation}
+                "abstract_violation": self.abstract_violation, "merged_timers": self.merged_timers}
 
 
 def peak_rss_mib() -> float:
@@ -1032,7 +1033,7 @@ def _search(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int]
     res = CheckResult(sc.name, len(sc.robots), opts.shield, opts.completeness, opts.max_late, opts.halts,
                       opts.mutant, model=model, lookahead=opts.quotient, liveness=opts.liveness and not merged)
     if merged:
-        res.method = "merged timers"
+        res.method, res.merged_timers = "merged timers", True
     t0 = time.perf_counter()
     max_states, max_depth = opts.max_states, opts.max_depth
     quot = None

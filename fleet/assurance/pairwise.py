@@ -357,6 +357,7 @@ def check_pairwise(sc: Scenario, opts: CheckOptions, progress: Callable[[int, in
         pw.run(quot.class_of(model.canon(model.initial())), progress)
     res = CheckResult(sc.name, len(sc.robots), opts.shield, opts.completeness, opts.max_late, opts.halts,
                       opts.mutant, liveness=False, method="pairwise")
+    res.merged_timers = opts.merge_timers  # the pair ticks ran on the merged yield timers
     res.seconds = time.perf_counter() - t0
     res.pair_classes = {f"MR{model.roster[a]}-MR{model.roster[b]}": len(c) for (a, b), c in pw.cls.items()}
     # transitions: the pair expansions' resolutions (the third robot's multiplicities are not

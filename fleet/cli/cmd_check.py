@@ -178,7 +178,8 @@ def _pairwise_line(r: CheckResult) -> str:
     pairs = "  ".join(f"{k} {v}" for k, v in (r.pair_classes or {}).items())
     return (f"{r.name}: {verdict}  pair classes {r.states} ({pairs})  parts {r.tables.get('parts', 0)}  "
             f"expansions {r.edges}  transitions {r.transitions}  depth {r.depth}  {r.seconds:.2f} s  "
-            f"peak {r.peak_mib:.0f} MiB  liveness not computed (--pairwise)")
+            f"peak {r.peak_mib:.0f} MiB  liveness not computed (--pairwise"
+            f"{', merged yield timers' if r.merged_timers else ''})")
 
 
 def _run(sc: Scenario, opts: CheckOptions, pairwise: bool, bar: "_Progress") -> CheckResult:

@@ -167,6 +167,8 @@ def test_cli_merge_timers(capsys, tmp_path):
                      "--counterexample", str(cx)]) == 3
     assert "merged-timer over-approximation found tick" in capsys.readouterr().out
     assert cli.main(["verify", str(cx)]) == 3
+    assert cli.main(["check", "--scenario", "2x2", "--robots", "3", "--pairwise", "--merge-timers"]) == 0
+    assert "liveness not computed (--pairwise, merged yield timers)" in capsys.readouterr().out
 
 
 def test_timeout_marks_the_expiring_branches():
