@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import json
 from collections import deque
+from contextlib import ExitStack
 from dataclasses import replace
 
 import pytest
 
 import fleet.assurance.check as check_mod
-from fleet.assurance.check import (MUTANTS, SUITE_MAPS, TIMEOUT, CheckOptions, Model, check, replay_trace,
-                                   suite_scenario)
+from fleet.assurance.check import (MUTANTS, SUITE_MAPS, TIMEOUT, CheckOptions, Model, check, mutant_patches,
+                                   replay_trace, suite_scenario)
 from fleet.assurance.quotient import M32
 from fleet.cli import main as cli
 from fleet.mission.scenario import RobotSpec, Scenario
@@ -133,8 +134,8 @@ def test_every_mutant_is_refuted_through_the_exact_search(mutant):
     assert r.violation is not None and r.method == "merged timers, then explicit"
     assert "merged timers" in r.abstract_violation and r.exit_status == 3
     assert len(r.violation_trace) == len(plain.violation_trace) and str(r.violation) == str(plain.violation)
-    with check_mod.ExitStack() as stack:
-        for p in check_mod.mutant_patches(mutant):
+    with ExitStack() as stack:
+        for p in mutant_patches(mutant):
             stack.enter_context(p)
         assert replay_trace(sc, replace(opts, merge_timers=False), r.violation_trace)[-1].violations
 
