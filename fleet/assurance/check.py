@@ -1013,16 +1013,23 @@ def check(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], 
     res = _search(sc, opts, progress)
     if not (opts.merge_timers and res.violation is not None):
         return res
-    exact = _search(sc, replace(opts, merge_timers=False, liveness=False), progress)
-    exact.method = "merged timers, then explicit"
-    exact.abstract_violation = f"{res.violation} (merged timers)"
+    return recheck_exactly(res, lambda: _search(sc, replace(opts, merge_timers=False, liveness=False), progress),
+                           "merged timers, then explicit", f"{res.violation} (merged timers)")
+
+
+def recheck_exactly(over: CheckResult, exact_search: Callable[[], CheckResult], method: str, found: str
+                    ) -> CheckResult:
+    """An over-approximation's result ``over`` found ``found``, which may be spurious: the exact
+    search decides.  Its result (named ``method``) when it refutes (exit 3, the real shortest
+    counterexample) or completes; otherwise ``over``, inconclusive (exit 1, never 0)."""
+    exact = exact_search()
+    exact.method, exact.abstract_violation = method, found
     if exact.violation is not None or exact.complete:
         return exact
-    res.abstract_violation, res.violation = exact.abstract_violation, None
-    res.complete = False
-    res.seconds += exact.seconds
-    res.peak_mib = max(res.peak_mib, exact.peak_mib)
-    return res
+    over.abstract_violation, over.violation, over.complete = found, None, False
+    over.seconds += exact.seconds
+    over.peak_mib = max(over.peak_mib, exact.peak_mib)
+    return over
 
 
 def _search(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None

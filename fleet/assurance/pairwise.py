@@ -43,7 +43,8 @@ from contextlib import ExitStack
 from dataclasses import dataclass, replace
 from typing import Callable
 
-from fleet.assurance.check import BASE, CheckOptions, CheckResult, Model, check, mutant_patches, peak_rss_mib
+from fleet.assurance.check import (BASE, CheckOptions, CheckResult, Model, check, mutant_patches, peak_rss_mib,
+                                   recheck_exactly)
 from fleet.assurance.quotient import M32, WHY, Part, Quotient
 from fleet.mission.scenario import Scenario
 from fleet.safety.monitor import Violation, check_tick
@@ -380,14 +381,10 @@ def prove(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], 
     res = check_pairwise(sc, opts, progress)
     if res.abstract_violation is None:
         return res
-    exact = check(sc, replace(opts, liveness=False), progress)
-    exact.method, exact.abstract_violation = "pairwise, then explicit", res.abstract_violation
-    exact.pair_classes = res.pair_classes
-    if exact.violation is not None or exact.complete:
-        return exact  # refuted (exit 3), or the explicit search completed safe (exit 0)
-    res.seconds += exact.seconds
-    res.peak_mib = max(res.peak_mib, exact.peak_mib)
-    return res
+    out = recheck_exactly(res, lambda: check(sc, replace(opts, liveness=False), progress),
+                          "pairwise, then explicit", res.abstract_violation)
+    out.pair_classes = res.pair_classes
+    return out
 
 
 __all__ = ["Pairwise", "AbstractViolation", "check_pairwise", "prove", "validate_pairwise"]
