@@ -34,7 +34,7 @@ import sys
 from contextlib import ExitStack
 from dataclasses import dataclass, field, replace
 from itertools import permutations, product
-from typing import Callable, Iterator
+from typing import TYPE_CHECKING, Callable, Iterator
 from unittest import mock
 
 from fleet.wire import keys, protocol
@@ -46,11 +46,14 @@ from fleet.wire.records import decision_message
 from fleet.mission.configs import robot_configs
 from robot_agent import step as step_mod
 from robot_agent.abstraction import intended
-from robot_agent.grid import GridMap, heading_angle
+from robot_agent.grid import Cell, GridMap, heading_angle
 from robot_agent.memory import REACH, STRICT, ReachView, TickNews, virtual_packet
 from robot_agent.packet import Packet, encode_packet
 from robot_agent.reach import reach_table
 from robot_agent.step import ALPHA, BETA, RobotState, StepResult, step
+
+if TYPE_CHECKING:  # pragma: no cover
+    from fleet.assurance.quotient import Quotient
 
 BASE = 1_000_000          # the tick of the frame every canonical state is expanded in
 LOW, HIGH = 0.0, 0.999999  # the scripted draws: below / above every threshold in (0, 1)
@@ -531,6 +534,14 @@ class Model:
         t = self._start_ticks(i, j, halted or {}, hcap or {})
         return {s: Known(t[s], self.starts[s], self.starts[s], frozenset(), False) for s in t}
 
+    def cells(self, key: int) -> tuple[Cell, ...]:
+        """Where the robots of canonical state ``key`` stand, in roster order."""
+        return tuple(self._sdec[(key >> self._sh_s[i]) & self._smask][0] for i in self.roster)
+
+    def halted(self, key: int) -> tuple[int, ...]:
+        """The robots halted in canonical state ``key`` (ids, sorted)."""
+        return tuple(i for i, _age in self._misc.items[(key >> 32) & M32][1])
+
     def at_goal(self, j: Joint) -> bool:
         return not j.halted and all(self.cfgs[i].controller.at_goal(j.sensed[i]) for i in self.roster)
 
@@ -935,6 +946,7 @@ class CheckResult:
     stuck_states: int = 0            # states from which no resolution reaches every goal
     liveness: bool = True            # False: not computed (CheckOptions.liveness off, --no-liveness)
     stuck_trace: list[Choice] = field(default_factory=list)
+    stuck_situations: list[Stuck] = field(default_factory=list)  # grouped by where the robots stand
     model: Model | None = None
     lookahead: bool = False          # the states counted are lookahead classes (quotient.py)
     tables: dict[str, int] = field(default_factory=dict)
@@ -963,8 +975,33 @@ class CheckResult:
                 "trace_ticks": len(self.violation_trace) if self.violation else None,
                 "goal_states": self.goal_states, "stuck_states": self.stuck_states if self.liveness else None,
                 "stuck_trace_ticks": len(self.stuck_trace) if self.stuck_states else None,
+                "stuck_situations": [x.summary(self.model.roster if self.model else ()) for x in self.stuck_situations]
+                if self.liveness else None,
                 "method": self.method, "pair_classes": self.pair_classes,
                 "abstract_violation": self.abstract_violation, "merged_timers": self.merged_timers}
+
+
+@dataclass(frozen=True)
+class Stuck:
+    """One liveness finding: the stuck states in which the robots stand on ``cells`` (roster
+    order) with ``halted`` halted, and a shortest trace into one of them (``None`` beyond
+    ``STUCK_TRACES`` situations)."""
+
+    cells: tuple[Cell, ...]
+    halted: tuple[int, ...]
+    states: int
+    ticks: int                        # the BFS depth of the shallowest: its shortest trace's length
+    trace: list[Choice] | None
+
+    def where(self, roster: tuple[int, ...]) -> dict[str, list[int]]:
+        return {f"MR{i}": list(c) for i, c in zip(roster, self.cells)}
+
+    def summary(self, roster: tuple[int, ...]) -> dict[str, object]:
+        return {"cells": self.where(roster), "halted": [f"MR{i}" for i in self.halted], "states": self.states,
+                "trace_ticks": self.ticks, "traced": self.trace is not None}
+
+
+STUCK_TRACES = 50  # situations that get a trace (each is re-derived tick by tick on concrete states)
 
 
 def peak_rss_mib() -> float:
@@ -1117,13 +1154,13 @@ def _search(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int]
         with ExitStack() as stack:  # the stuck trace is re-derived with the same step()
             for p in mutant_patches(opts.mutant):
                 stack.enter_context(p)
-            _liveness(res, model, keys_, succ_off, succ, goal, parent, quot)
+            _liveness(res, model, keys_, succ_off, succ, goal, parent, depth, quot)
     res.tables = {**model.table_sizes(), **(quot.table_sizes() if quot is not None else {})}
     res.peak_mib = peak_rss_mib()  # after the liveness pass, which briefly holds the edge arrays
     return res
 
 
-def _liveness(res: CheckResult, model: Model, keys_, succ_off, succ, goal, parent, quot=None) -> None:
+def _liveness(res: CheckResult, model: Model, keys_, succ_off, succ, goal, parent, depth, quot=None) -> None:
     """States that cannot reach 'every robot at its goal' under any resolution (backward BFS on
     the successor arrays, vectorised)."""
     import numpy as np
@@ -1151,8 +1188,34 @@ def _liveness(res: CheckResult, model: Model, keys_, succ_off, succ, goal, paren
         frontier = preds
     stuck = np.flatnonzero(~can)
     res.stuck_states = int(stuck.size)
-    if stuck.size:  # ids are in BFS order: the first stuck id is a shallowest one
-        res.stuck_trace = _trace(model, keys_, parent, int(stuck[0]), quot)
+    if stuck.size:
+        res.stuck_situations = _situations(model, keys_, parent, depth, stuck.tolist(), quot)
+        res.stuck_trace = res.stuck_situations[0].trace or []
+
+
+def _situations(model: Model, keys_: list[int], parent: array, depth: array, stuck: list[int],
+                quot: Quotient | None = None) -> list[Stuck]:
+    """The stuck states grouped by situation (where the robots stand, and which are halted),
+    shallowest first, each with its count and a shortest trace (docs/assurance.md, "Liveness").
+
+    States of one situation differ in what the robots know and plan, their headings and the
+    packets in flight; one trace each keeps the report readable when thousands of states are
+    stuck in a handful of places.  Ids are in BFS order, so a situation's first id is a
+    shallowest one and ``depth`` is its trace's length."""
+    where = quot.cells if quot is not None else model.cells
+    first: dict[tuple, int] = {}
+    count: dict[tuple, int] = {}
+    for sid in stuck:
+        key = keys_[sid]
+        c = (where(key), () if quot is not None else model.halted(key))
+        if c not in first:
+            first[c] = sid
+        count[c] = count.get(c, 0) + 1
+    out = []
+    for n, ((cells, halted), sid) in enumerate(first.items()):
+        trace = _trace(model, keys_, parent, sid, quot) if n < STUCK_TRACES else None
+        out.append(Stuck(cells, halted, count[(cells, halted)], depth[sid], trace))
+    return out
 
 
 # ---------------------------------------------------------------------------------------------

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Iterator, NamedTuple
 
 from fleet.safety.ledger import Known
 from fleet.safety.monitor import check_tick
+from robot_agent.grid import Cell
 from robot_agent.memory import NO_NEWS
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -279,6 +280,10 @@ class Quotient:
                 else:
                     succ = [self._join(rids, scodes, sp, rows) for sp in self._fates(rest, tuple(sent))]
                 yield 0, succ, mult, viols, at_goal, None
+
+    def cells(self, key: int) -> tuple[Cell, ...]:
+        """Where the robots of class ``key`` stand, in roster order."""
+        return tuple(self._parts.items[(key >> sh) & M32].cell for sh in self._sh)
 
     def at_goal(self, key: int) -> bool:
         return all(self._goal[i](self.m._sdec[self._parts.items[(key >> sh) & M32].scode])

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from dataclasses import replace
@@ -68,8 +69,27 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "any tick (an over-approximation: a violation found is re-checked exactly)")
     p.add_argument("--json", action="store_true", help="one JSON object per instance, then a total line")
     p.add_argument("--counterexample", metavar="FILE.mcap", help="write the shortest counterexample as MCAP")
+    p.add_argument("--stuck-traces", metavar="DIR",
+                   help="write one MCAP recording per liveness finding (stuck situation) into DIR")
     p.add_argument("--progress", action="store_true", help="progress on stderr even when not a TTY")
     p.set_defaults(func=cmd_check)
+
+
+def _stuck_folder(args: argparse.Namespace) -> None:
+    """Refuse ``--stuck-traces`` early (before any search) when it cannot be honoured, and create
+    the folder."""
+    if args.no_liveness or args.pairwise or args.merge_timers:
+        why = "--no-liveness" if args.no_liveness else "--pairwise" if args.pairwise else "--merge-timers"
+        raise UserError("--stuck-traces", f"needs the liveness pass, which {why} leaves out")
+    if not args.stuck_traces:
+        raise UserError("--stuck-traces", "expected a directory, got an empty path")
+    folder = Path(args.stuck_traces)
+    if folder.exists() and not folder.is_dir():
+        raise UserError("--stuck-traces", f"{folder} exists and is not a directory")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError("--stuck-traces", f"cannot create {folder}: {exc.strerror or exc}") from None
 
 
 def _instances(args: argparse.Namespace) -> list[Scenario]:
@@ -123,6 +143,8 @@ def _options(args: argparse.Namespace) -> CheckOptions:
                         reduce=not args.no_reduce, lookahead=not args.no_lookahead,
                         liveness=not args.no_liveness, merge_timers=args.merge_timers)
     opts.validate()
+    if args.stuck_traces is not None:
+        _stuck_folder(args)
     if args.max_depth is not None and args.max_depth < 1:
         raise UserError("--max-depth", "must be at least 1")
     if args.pairwise:
@@ -170,6 +192,43 @@ def _line(r: CheckResult) -> str:
             f"{r.seconds:.2f} s  {r.states_per_s:.0f} states/s  peak {r.peak_mib:.0f} MiB{live}")
 
 
+SITUATIONS_SHOWN = 10  # text output; --json lists every situation
+
+
+def _stuck_lines(sc: Scenario, opts: CheckOptions, r: CheckResult) -> list[str]:
+    """The liveness finding: the stuck situations (where the robots stand), then the shortest trace."""
+    kind = "deadlocked" if opts.shield == "alpha" else "cannot reach all arrived"
+    sits = r.stuck_situations
+    lines = [f"  {r.stuck_states} states {kind}, in {len(sits)} situation{'s' if len(sits) != 1 else ''} "
+             f"(where the robots stand; shortest trace of each):"]
+    for x in sits[:SITUATIONS_SHOWN]:
+        where = " ".join(f"MR{i}{c}" for i, c in zip(sc.roster, x.cells))
+        halted = f" (halted: {', '.join(f'MR{i}' for i in x.halted)})" if x.halted else ""
+        lines.append(f"    {where}{halted}: {x.states} states, {x.ticks} ticks")
+    if len(sits) > SITUATIONS_SHOWN:
+        lines.append(f"    ... and {len(sits) - SITUATIONS_SHOWN} more (--json lists every one)")
+    lines.append(f"  shortest trace ({len(r.stuck_trace)} ticks):")
+    return lines + format_trace(sc, opts, r.stuck_trace)
+
+
+def _file_stem(name: str) -> str:
+    """An instance name as a portable file name (``--all-placements`` names hold ``: | > ( ),``)."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("_") or "instance"
+
+
+def _write_stuck(folder: Path, sc: Scenario, opts: CheckOptions, r: CheckResult) -> int:
+    """One MCAP recording per traced stuck situation, ``<instance>-stuck-NN.mcap`` in ``folder``
+    (an earlier run's files of this instance are replaced); returns how many were written."""
+    stem = _file_stem(sc.name)
+    for old in folder.glob(f"{stem}-stuck-*.mcap"):
+        old.unlink()
+    n = 0
+    for n, x in enumerate((x for x in r.stuck_situations if x.trace is not None), 1):
+        write_counterexample(str(folder / f"{stem}-stuck-{n:02d}.mcap"), sc, opts, x.trace,
+                             {**r.summary(), "stuck_cells": x.where(sc.roster)})
+    return n
+
+
 def _pairwise_line(r: CheckResult) -> str:
     if r.abstract_violation:
         verdict = f"INCONCLUSIVE (a violating pair transition, {r.abstract_violation}, not reached exactly)"
@@ -199,6 +258,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     worst = 0
     first_bad: tuple[Scenario, CheckResult] | None = None
+    stuck_files = 0
     quiet = len(instances) > 20 and not args.json
     for sc in instances:
         r = _run(sc, opts, args.pairwise, bar)
@@ -211,9 +271,12 @@ def cmd_check(args: argparse.Namespace) -> int:
         elif not quiet or r.violation or not r.complete:
             print(_line(r))
             if r.stuck_states and not quiet:
-                kind = "deadlocked" if opts.shield == "alpha" else "cannot reach all arrived"
-                print(f"  {r.stuck_states} states {kind}; shortest trace ({len(r.stuck_trace)} ticks):")
-                print("\n".join(format_trace(sc, opts, r.stuck_trace)))
+                print("\n".join(_stuck_lines(sc, opts, r)))
+        if args.stuck_traces is not None and r.stuck_situations:
+            n = _write_stuck(Path(args.stuck_traces), sc, opts, r)
+            stuck_files += n
+            if not args.json and not quiet:
+                print(f"  {n} stuck trace{'s' if n != 1 else ''} written to {args.stuck_traces}")
         if r.violation and opts.mutant is None and len(instances) > 1:
             pass  # keep going: report every instance
     total = {"instances": len(results), "states": sum(r.states for r in results),
@@ -251,4 +314,7 @@ def cmd_check(args: argparse.Namespace) -> int:
                 print(f"counterexample written to {Path(args.counterexample)}")
     elif args.counterexample and not args.json:
         print("no counterexample: nothing written")
+    if args.stuck_traces is not None and not args.json and (quiet or not stuck_files):
+        print(f"{stuck_files} stuck trace{'s' if stuck_files != 1 else ''} written to {args.stuck_traces}"
+              + ("" if stuck_files else " (no stuck state, or the liveness pass did not run)"))
     return worst

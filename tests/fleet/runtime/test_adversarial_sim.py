@@ -32,7 +32,7 @@ from hypothesis import strategies as st
 
 import fleet.runtime.sim
 from fleet.mission.configs import robot_configs
-from fleet.mission.scenario import RobotSpec, Scenario, validate
+from fleet.mission.scenario import RobotSpec, Scenario, load_scenario, validate
 from fleet.mission.scenario import largest_component as scenario_largest_component
 from fleet.runtime.sim import FleetSim
 from netem.loss import LinkSpec, LossNetwork
@@ -396,9 +396,31 @@ def test_goal_parked_robot_at_the_mouth_of_a_dead_end_lets_the_other_robot_in() 
     assert all(arrivals(["..", "..", ".@", ".."], [((0, 1), 3, (1, 0)), ((0, 0), 3, (0, 0))]))
 
 
-@pytest.mark.xfail(strict=True, reason="LIVENESS: two goal-parked robots guard the only entrances "
-                   "((1, 3) and, via the pocket (0, 2), (0, 1)) of robot 1's goal (1, 2); yields into the "
-                   "pocket behind the goal trap the yielder and the robots yield to each other in turn")
+PING_PONG_ROWS = ["@....", "..@@.", ".@...", "....."]
+PING_PONG_ROBOTS = [((3, 3), 1, (1, 2)), ((1, 3), 1, (1, 3)), ((0, 1), 3, (0, 1))]
+
+
+@pytest.mark.xfail(strict=True, reason="LIVENESS (slow, not a deadlock): two goal-parked robots guard the "
+                   "only entrances ((1, 3) and, via the pocket (0, 2), (0, 1)) of robot 1's goal (1, 2); robot 2 "
+                   "yields into the pocket behind the goal, then robots 1 and 2 yield to each other in turn "
+                   "until the random draws break the cycle: seed 3 needs 1,819 ticks "
+                   "(test_the_yield_ping_pong_is_slow_not_a_deadlock)")
 def test_goal_between_two_parked_robots() -> None:
-    rows = ["@....", "..@@.", ".@...", "....."]
-    assert all(arrivals(rows, [((3, 3), 1, (1, 2)), ((1, 3), 1, (1, 3)), ((0, 1), 3, (0, 1))]))
+    assert all(arrivals(PING_PONG_ROWS, PING_PONG_ROBOTS))
+
+
+def test_the_yield_ping_pong_is_slow_not_a_deadlock() -> None:
+    """Why the xfail above fails: one seed of ten needs more than its 1,000 ticks, and every seed
+    arrives given 2,000. The ping-pong is a cycle that beta's random draws leave with some
+    probability each round, not a trap: over 2,000 seeds every run arrives (docs/assurance.md,
+    "Liveness findings"). So no state such a run visits is stuck in the sense of ``fleet check``'s
+    liveness report (no resolution reaches all arrived): the run's own continuation is one."""
+    assert arrivals(PING_PONG_ROWS, PING_PONG_ROBOTS) == [True] * 3 + [False] + [True] * 6
+    assert all(arrivals(PING_PONG_ROWS, PING_PONG_ROBOTS, ticks=2000))
+
+
+def test_the_built_in_ping_pong_scenario_is_this_one() -> None:
+    """``fleet sim --scenario goal-between-parked --seed 3`` reproduces the slow run from the CLI."""
+    sc = load_scenario("goal-between-parked")
+    assert sc.grid == GridMap.from_rows(PING_PONG_ROWS)
+    assert [(r.start, r.heading, r.target) for r in sc.robots] == PING_PONG_ROBOTS
