@@ -333,39 +333,52 @@ class Pairwise:
                 progress(self.count, len(self.work), self.depth(pair, key))
 
 
-def validate_pairwise(opts: CheckOptions) -> None:
-    """The options the pairwise proof supports (the quotient's: nothing late, no halts)."""
+def validate_pairwise(opts: CheckOptions, flag: str = "--pairwise") -> None:
+    """The options a compositional proof supports (the quotient's: nothing late, no halts)."""
     if opts.max_late:
-        raise UserError("--max-late", "--pairwise supports only --max-late 0")
+        raise UserError("--max-late", f"{flag} supports only --max-late 0")
     if opts.halts:
-        raise UserError("--halts", "not supported with --pairwise")
+        raise UserError("--halts", f"not supported with {flag}")
 
 
-def check_pairwise(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None
-                   ) -> CheckResult:
-    """The pairwise fixpoint of three robots on ``sc`` under ``opts``: ``complete`` and no
-    ``abstract_violation`` is a proof that no reachable transition violates an invariant."""
+def run_compositional(sc: Scenario, opts: CheckOptions, flag: str, method: str, solve: Callable[[Quotient], object]
+                      ) -> tuple[CheckResult, Model, Quotient, object]:
+    """Validate a three-robot compositional proof, build its model and quotient under the
+    mutant's patches, and run ``solve`` on them; the result has the common fields filled in
+    (``seconds`` included), the proof's own are for the caller."""
     if len(sc.robots) != 3:
-        raise UserError("--robots", f"--pairwise checks three robots, got {len(sc.robots)}")
-    validate_pairwise(opts)
+        raise UserError("--robots", f"{flag} checks three robots, got {len(sc.robots)}")
+    validate_pairwise(opts, flag)
     t0 = time.perf_counter()
     with ExitStack() as stack:
         for p in mutant_patches(opts.mutant):
             stack.enter_context(p)
         model = Model(sc, opts)
         quot = Quotient(model)
-        pw = Pairwise(quot, opts.max_states)
-        pw.run(quot.class_of(model.canon(model.initial())), progress)
+        out = solve(quot)
     res = CheckResult(sc.name, len(sc.robots), opts.shield, opts.completeness, opts.max_late, opts.halts,
-                      opts.mutant, liveness=False, method="pairwise")
+                      opts.mutant, liveness=False, method=method)
     res.merged_timers = opts.merge_timers  # the pair ticks ran on the merged yield timers
     res.seconds = time.perf_counter() - t0
+    res.step_calls, res.memo_hits = model.step_calls, model.memo_hits
+    return res, model, quot, out
+
+
+def check_pairwise(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None
+                   ) -> CheckResult:
+    """The pairwise fixpoint of three robots on ``sc`` under ``opts``: ``complete`` and no
+    ``abstract_violation`` is a proof that no reachable transition violates an invariant."""
+    def solve(quot: Quotient) -> Pairwise:
+        pw = Pairwise(quot, opts.max_states)
+        pw.run(quot.class_of(quot.m.canon(quot.m.initial())), progress)
+        return pw
+
+    res, model, quot, pw = run_compositional(sc, opts, "--pairwise", "pairwise", solve)
     res.pair_classes = {f"MR{model.roster[a]}-MR{model.roster[b]}": len(c) for (a, b), c in pw.cls.items()}
     # transitions: the pair expansions' resolutions (the third robot's multiplicities are not
     # counted, so not comparable with the explicit search's); edges: the expansions
     res.states, res.transitions, res.edges = pw.count, pw.transitions, pw.expansions
     res.depth = max((-1 - t[0] for c in pw.cls.values() for t in c.values()), default=0)
-    res.step_calls, res.memo_hits = model.step_calls, model.memo_hits
     res.complete = pw.complete
     res.abstract_violation = str(pw.violation) if pw.violation else None
     res.tables = {"parts": len(quot._parts), "expansions": pw.expansions, "part_memo": len(quot._pmemo)}
@@ -387,4 +400,4 @@ def prove(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], 
     return out
 
 
-__all__ = ["Pairwise", "AbstractViolation", "check_pairwise", "prove", "validate_pairwise"]
+__all__ = ["Pairwise", "AbstractViolation", "check_pairwise", "prove", "validate_pairwise", "run_compositional"]

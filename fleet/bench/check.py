@@ -11,7 +11,9 @@ the per-map caches):
   every link-fate combination is joined; the same graph);
 * ``canonical``: the canonical-state search (``CheckOptions(lookahead=False)``), the baseline;
 * ``pairwise`` (three-robot instances only): the compositional proof of
-  :func:`fleet.assurance.pairwise.check_pairwise` (its states are pair classes; safety only).
+  :func:`fleet.assurance.pairwise.check_pairwise` (its states are pair classes; safety only);
+* ``knowledge`` (three-robot instances only): the pairwise knowledge sets of
+  :func:`fleet.assurance.knowledge.check_knowledge` (its states are pair cores; safety only).
 
 Per instance and variant: states (classes for the lookahead variants), transitions, edges, depth,
 seconds (the checker's own wall time, :attr:`CheckResult.seconds`: the search, not the liveness
@@ -26,7 +28,7 @@ Checks (each failure is an error line on stderr and exit 1: it means a bug in th
 variants agree on the verdict (safe / violation / cut by ``--max-states``; when every variant is
 complete, also on whether some state cannot reach the goal, and a violation's shortest trace has
 one length), and the two lookahead variants, when both complete, agree exactly on states,
-transitions, edges, depth, goal and stuck counts.  The pairwise proof must never say safe where a
+transitions, edges, depth, goal and stuck counts.  The compositional proofs must never say safe where a
 search finds a violation (its verdict "proved" counts as safe; a violating pair transition, as
 inconclusive).  Exit 3 when they agree that a violation is reachable, else 0.  Nothing here
 asserts a speed.
@@ -48,6 +50,7 @@ from fleet.assurance.check import (
     check,
     suite_scenario,
 )
+from fleet.assurance.knowledge import check_knowledge
 from fleet.assurance.pairwise import check_pairwise
 from fleet.bench.common import machine, peak_rss_mb, reset_peak
 from fleet.wire.errors import UserError
@@ -59,9 +62,10 @@ VARIANTS: dict[str, dict] = {
     "unfactored": {"factored": False},
     "canonical": {"lookahead": False},
     "pairwise": {},
+    "knowledge": {},
 }
 BASELINE = "canonical"
-PAIRWISE = "pairwise"  # run on three-robot instances only
+COMPOSITIONAL = {"pairwise": check_pairwise, "knowledge": check_knowledge}  # three-robot instances only
 EXACT = ("states", "transitions", "edges", "depth", "goal_states", "stuck_states")
 
 
@@ -114,7 +118,8 @@ def parse_instances(text: str) -> list[Instance]:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("check", help="fleet check's searches: lookahead, unfactored, canonical states, pairwise")
+    p = sub.add_parser("check", help="fleet check's searches: lookahead, unfactored, canonical states, pairwise, "
+                                     "knowledge sets")
     p.add_argument("--instances", default=INSTANCES, metavar="NAME:N:SHIELD:RULE,...",
                    help=f"suite instances (default {INSTANCES})")
     p.add_argument("--repeat", type=int, default=3, help="runs per instance and variant (the best is reported)")
@@ -131,7 +136,7 @@ def run_once(inst: Instance, variant: str, max_states: int, live=None) -> dict:
                         **VARIANTS[variant])
     gc.collect()
     has_peak = reset_peak()
-    res = (check_pairwise if variant == PAIRWISE else check)(sc, opts, progress=live)
+    res = COMPOSITIONAL.get(variant, check)(sc, opts, progress=live)
     peak = round(peak_rss_mb(), 1) if has_peak else None
     s = res.summary()
     secs = res.seconds  # unrounded: a tiny search takes well under a millisecond
@@ -230,7 +235,7 @@ def cmd_bench_check(args: argparse.Namespace) -> int:
         raise UserError("--max-states", "must be at least 1")
     load0 = _load()
     t0 = time.perf_counter()
-    variants = {i.label: [v for v in VARIANTS if v != PAIRWISE or i.robots == 3] for i in insts}
+    variants = {i.label: [v for v in VARIANTS if v not in COMPOSITIONAL or i.robots == 3] for i in insts}
     total, done = sum(len(v) for v in variants.values()) * args.repeat, 0
     rows, errors = [], []
     pre = "\r\033[K" if sys.stderr.isatty() else ""  # clears the in-place line of _live

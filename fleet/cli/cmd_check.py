@@ -29,6 +29,7 @@ from fleet.assurance.check import (
     suite_scenario,
     write_counterexample,
 )
+from fleet.assurance import knowledge
 from fleet.assurance.pairwise import prove, validate_pairwise
 from fleet.mission.scenario import Scenario, load_map_file, load_scenario, resolve_mapf_file
 from fleet.wire.errors import UserError
@@ -64,6 +65,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pairwise", action="store_true",
                    help="three robots: prove safety compositionally, per pair of robots (an over-approximation; "
                         "no liveness); two-robot instances keep the exact search")
+    p.add_argument("--knowledge-sets", action="store_true",
+                   help="three robots: prove safety per pair of robots, with each robot's memories kept as a set "
+                        "beside the exact pair of controller states (an over-approximation; no liveness); "
+                        "two-robot instances keep the exact search")
     p.add_argument("--merge-timers", action="store_true",
                    help="safety only: one state for a yield timer of 1..yield_hold-1, which may then expire at "
                         "any tick (an over-approximation: a violation found is re-checked exactly)")
@@ -78,8 +83,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _stuck_folder(args: argparse.Namespace) -> None:
     """Refuse ``--stuck-traces`` early (before any search) when it cannot be honoured, and create
     the folder."""
-    if args.no_liveness or args.pairwise or args.merge_timers:
-        why = "--no-liveness" if args.no_liveness else "--pairwise" if args.pairwise else "--merge-timers"
+    if args.no_liveness or args.pairwise or args.knowledge_sets or args.merge_timers:
+        why = ("--no-liveness" if args.no_liveness else "--pairwise" if args.pairwise
+               else "--knowledge-sets" if args.knowledge_sets else "--merge-timers")
         raise UserError("--stuck-traces", f"needs the liveness pass, which {why} leaves out")
     if not args.stuck_traces:
         raise UserError("--stuck-traces", "expected a directory, got an empty path")
@@ -147,12 +153,15 @@ def _options(args: argparse.Namespace) -> CheckOptions:
         _stuck_folder(args)
     if args.max_depth is not None and args.max_depth < 1:
         raise UserError("--max-depth", "must be at least 1")
-    if args.pairwise:
-        validate_pairwise(opts)
+    if args.pairwise and args.knowledge_sets:
+        raise UserError("--knowledge-sets", "choose one compositional proof: --pairwise or --knowledge-sets")
+    if args.pairwise or args.knowledge_sets:
+        flag = "--pairwise" if args.pairwise else "--knowledge-sets"
+        (validate_pairwise if args.pairwise else knowledge.validate_knowledge)(opts)
         if args.max_depth is not None:
-            raise UserError("--max-depth", "not supported with --pairwise (a fixpoint, not a search by ticks)")
+            raise UserError("--max-depth", f"not supported with {flag} (a fixpoint, not a search by ticks)")
         if args.robots == 2:
-            raise UserError("--robots", "--pairwise checks three robots (two robots: the exact search)")
+            raise UserError("--robots", f"{flag} checks three robots (two robots: the exact search)")
     return opts
 
 
@@ -175,7 +184,7 @@ class _Progress:
 
 
 def _line(r: CheckResult) -> str:
-    if r.method == "pairwise":
+    if r.method in ("pairwise", "knowledge sets"):
         return _pairwise_line(r)
     verdict = ("VIOLATION" if r.violation else "safe" if r.complete else "INCOMPLETE (bound hit)")
     live = ("" if not r.complete or r.violation else f"  cannot-reach-goal states {r.stuck_states}"
@@ -186,7 +195,8 @@ def _line(r: CheckResult) -> str:
         if r.abstract_violation:
             verdict = f"INCONCLUSIVE (merged timers found {r.abstract_violation}; the exact search was cut)"
     elif r.abstract_violation:
-        over = "merged-timer" if r.method.startswith("merged") else "pairwise"
+        over = ("merged-timer" if r.method.startswith("merged") else
+                "knowledge-set" if r.method.startswith("knowledge") else "pairwise")
         kind += f" (explicit search after the {over} over-approximation found {r.abstract_violation})"
     return (f"{r.name}: {verdict}  states {r.states}{kind}  transitions {r.transitions}  edges {r.edges}  depth {r.depth}  "
             f"{r.seconds:.2f} s  {r.states_per_s:.0f} states/s  peak {r.peak_mib:.0f} MiB{live}")
@@ -230,21 +240,29 @@ def _write_stuck(folder: Path, sc: Scenario, opts: CheckOptions, r: CheckResult)
 
 
 def _pairwise_line(r: CheckResult) -> str:
+    """The line of a compositional proof (``--pairwise`` or ``--knowledge-sets``)."""
+    ks = r.method == "knowledge sets"
     if r.abstract_violation:
         verdict = f"INCONCLUSIVE (a violating pair transition, {r.abstract_violation}, not reached exactly)"
     else:
-        verdict = "safe (pairwise proof)" if r.complete else "INCOMPLETE (bound hit)"
+        verdict = ("safe (pairwise knowledge sets)" if ks else "safe (pairwise proof)") if r.complete \
+            else "INCOMPLETE (bound hit)"
     pairs = "  ".join(f"{k} {v}" for k, v in (r.pair_classes or {}).items())
-    return (f"{r.name}: {verdict}  pair classes {r.states} ({pairs})  parts {r.tables.get('parts', 0)}  "
+    sizes = (f"pair cores {r.states} ({pairs})  knowledge {r.tables.get('knowledge', 0)}  "
+             f"part inputs {r.tables.get('part_inputs', 0)}" if ks else
+             f"pair classes {r.states} ({pairs})  parts {r.tables.get('parts', 0)}")
+    return (f"{r.name}: {verdict}  {sizes}  "
             f"expansions {r.edges}  transitions {r.transitions}  depth {r.depth}  {r.seconds:.2f} s  "
-            f"peak {r.peak_mib:.0f} MiB  liveness not computed (--pairwise"
+            f"peak {r.peak_mib:.0f} MiB  liveness not computed ({'--knowledge-sets' if ks else '--pairwise'}"
             f"{', merged yield timers' if r.merged_timers else ''})")
 
 
-def _run(sc: Scenario, opts: CheckOptions, pairwise: bool, bar: "_Progress") -> CheckResult:
+def _run(sc: Scenario, opts: CheckOptions, args: argparse.Namespace, bar: "_Progress") -> CheckResult:
     try:
-        if pairwise and len(sc.robots) == 3:
+        if args.pairwise and len(sc.robots) == 3:
             return prove(sc, opts, progress=bar)
+        if args.knowledge_sets and len(sc.robots) == 3:
+            return knowledge.prove(sc, opts, progress=bar)
         return check(sc, opts, progress=bar)
     finally:
         bar.close()
@@ -261,7 +279,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     stuck_files = 0
     quiet = len(instances) > 20 and not args.json
     for sc in instances:
-        r = _run(sc, opts, args.pairwise, bar)
+        r = _run(sc, opts, args, bar)
         results.append(r)
         worst = max(worst, r.exit_status)
         if r.violation and first_bad is None:
@@ -286,7 +304,7 @@ def cmd_check(args: argparse.Namespace) -> int:
              "stuck_instances": sum(r.stuck_states > 0 for r in results),
              "stuck_states": sum(r.stuck_states for r in results),
              "liveness_not_computed": sum(not r.liveness for r in results),
-             "pairwise_proofs": sum(r.method == "pairwise" and r.complete for r in results),
+             "pairwise_proofs": sum(r.method in ("pairwise", "knowledge sets") and r.complete for r in results),
              "peak_mib": round(max((r.peak_mib for r in results), default=0.0), 1), "exit": worst}
     if args.no_liveness:
         total["stuck_instances"] = total["stuck_states"] = None

@@ -7,6 +7,7 @@ import pytest
 
 from fleet.bench.check import (
     BASELINE,
+    COMPOSITIONAL,
     VARIANTS,
     Instance,
     disagreements,
@@ -26,8 +27,8 @@ def test_json_of_one_tiny_instance(capsys) -> None:
     (row,) = doc["instances"]
     assert (row["instance"], row["shield"], row["completeness"], row["agree"]) == ("2x2-n2", "alpha", "strict", True)
     v = row["variants"]
-    assert set(v) == {"lookahead", "unfactored", "canonical"}  # pairwise: three robots only
-    assert set(VARIANTS) == set(v) | {"pairwise"}
+    assert set(v) == {"lookahead", "unfactored", "canonical"}  # pairwise, knowledge: three robots only
+    assert set(VARIANTS) == set(v) | {"pairwise", "knowledge"}
     assert all(v["lookahead"][k] == v["unfactored"][k] for k in COUNTS)
     assert (v["lookahead"]["states"], v["canonical"]["states"]) == (191, 528)  # pinned in tests/fleet/assurance
     for x in v.values():
@@ -40,7 +41,7 @@ def test_json_of_one_tiny_instance(capsys) -> None:
 def test_table_and_machine_line(capsys) -> None:
     assert main(["bench", "check", "--instances", "2x3:2:alpha:reach", "--repeat", "1"]) == 0
     out = capsys.readouterr().out
-    assert out.count("| 2x3-n2 | alpha | reach |") == len(VARIANTS) - 1
+    assert out.count("| 2x3-n2 | alpha | reach |") == len(VARIANTS) - len(COMPOSITIONAL)  # two robots
     assert "Command: `fleet bench check --instances 2x3:2:alpha:reach --repeat 1" in out and "Python" in out
 
 
@@ -51,6 +52,7 @@ def test_three_robots_add_the_pairwise_proof(capsys) -> None:
     assert set(v) == set(VARIANTS) and row["agree"]
     assert v["pairwise"]["states"] == 1446 + 1318 + 1220 and v["pairwise"]["verdict"] == "safe (no liveness)"
     assert v["lookahead"]["states"] == 19_646 and v["pairwise"]["speedup"] > 0
+    assert v["knowledge"]["states"] == 14 + 13 + 15 and v["knowledge"]["verdict"] == "safe (no liveness)"
 
 
 def test_a_pairwise_proof_of_a_violated_instance_is_an_error() -> None:

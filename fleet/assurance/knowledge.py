@@ -1,0 +1,379 @@
+"""Pairwise knowledge sets: ``fleet check --knowledge-sets``, a compositional safety proof for three
+robots whose robots' memories are kept as sets (docs/assurance.md, "Pairwise knowledge sets").
+
+The explicit search stores joint classes; at N = 3 under beta ``reach`` they are products of the
+robots' memories of each other (each lost link varies one independently), and their number grows
+3-6x a tick past 45 M on 3x3-centre.  ``--pairwise`` (pairwise.py) splits the classes into pairs
+of parts, but a part still carries its robot's memory, so the pairs multiply memories too.
+
+*The abstraction.*  Split robot r's share of a tick-start state into its *core*
+``x_r = (controller state without memory, sensed state, packet sent at the previous tick or
+NONE)`` and its *knowledge* ``m_r = (memory, the monitor's rebuilt memory row of r)``.  Per
+unordered pair {a, b} keep a set of pair cores ``(x_a, x_b)``, and per pair core the two sets of
+knowledge ``K_a``, ``K_b`` that a and b can hold there.  The third robot k enters through its
+packet q: ``sent(x_k)`` for any ``x_k`` seen with both (``(x_a, x_k)`` a pair core of {a, k} and
+``(x_b, x_k)`` one of {b, k}), or nothing.  The pair tick: for each such q, every knowledge of a
+in ``K_a`` and of b in ``K_b``, every delivery to a (a subset of b's packet and q) and to b, every
+outcome of their ``step()`` (``Quotient._part``, memoised, the same as the explicit search), and
+every moved/stayed bit; each successor pair core gets the successors' knowledge.
+
+*Theorem (soundness).*  If the fixpoint is complete and no pair transition violates an
+invariant, no reachable joint transition does.  *Proof.*  Invariant: for every reachable state
+``(x_1, x_2, x_3, m_1, m_2, m_3)`` and pair {a, b}, ``(x_a, x_b)`` is a pair core with ``m_a`` in
+``K_a`` and ``m_b`` in ``K_b``.  It holds initially (the initial state's projections are added
+first).  A joint transition chooses per robot its deliveries, its outcome of ``step()`` and its
+moved bit.  Robot r's outcome is a function of ``(x_r, m_r)`` and its delivery (``_part``'s
+arguments); a's delivery is a subset of b's packet and k's packet ``q = sent(x_k)``, and q is
+among the pair core's third packets because ``(x_a, x_k)`` and ``(x_b, x_k)`` are pair cores (the
+invariant).  So the expansion of ``(x_a, x_b)`` with q and the same choices yields the
+successors' ``(x'_a, x'_b)`` and adds ``m'_a``, ``m'_b``.  A violation of a joint transition is one
+of a mover or of two robots (``test_every_invariant_is_about_one_mover_or_two_robots``), and
+every quantity it reads (cells, announcements, a mover's verdict from its own part) is the same
+in that pair's transition.  QED.
+
+An over-approximation: knowledge of a and b is decorrelated from the third robot's actual state
+and from each other's across pair cores, so a violation found here may be spurious;
+:func:`prove` then runs the explicit search (exit 3 with the real shortest counterexample, or
+its verdict, else exit 1, never 0).  Measured on every instance whose canonical states the tests
+enumerate, the pair cores and knowledge sets are exactly the projections of the reachable
+states.  Liveness is not computed.  Supported: three robots, ``--max-late 0``, no ``--halts``
+(the quotient's own limits); with ``--merge-timers`` it runs on the merged model.
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, replace
+from itertools import product
+from typing import Callable
+
+from fleet.assurance.check import BASE, M32, CheckOptions, CheckResult, _Table, check, peak_rss_mib, recheck_exactly
+from fleet.assurance.pairwise import run_compositional, validate_pairwise
+from fleet.assurance.quotient import WHY, Quotient
+from fleet.mission.scenario import Scenario
+from fleet.safety.monitor import Violation, check_tick
+from fleet.wire.errors import UserError
+
+NONE = -1      # no packet: nothing sent at the previous tick (or withheld after a failed move)
+PAIRS = ((0, 1), (0, 2), (1, 2))
+EMPTY: frozenset = frozenset()
+Core = tuple[int, int, int]     # (controller state id without memory, sensed code, packet id or NONE)
+Know = tuple[int, int]          # (memory id, monitor row id)
+Key = tuple                     # one outcome as the pair tick reads it (see KnowledgeSets._outs)
+
+
+@dataclass
+class AbstractViolation:
+    """A violating pair transition of the over-approximation (may be spurious)."""
+
+    pair: tuple[int, int]          # robot ids
+    violation: Violation
+    depth: int                     # the pair core's discovery depth (ticks from the start)
+
+    def __str__(self) -> str:
+        a, b = self.pair
+        v = self.violation
+        return (f"MR{a}-MR{b} (a pair core of depth {self.depth}): {v.kind}, robots "
+                f"{', '.join(f'MR{r}' for r in v.robots)} at {', '.join(map(str, v.cells))}")
+
+
+class KnowledgeSets:
+    """The fixpoint of the pair tick over pair cores with knowledge sets (three robots).
+
+    ``cores[pair][(x_a, x_b)] = [K_a, K_b, depth]``; ``partners[(r, s)][x_r]`` the cores of s seen
+    with ``x_r`` (the third packets come from there); a FIFO worklist of pair cores to expand
+    again (their knowledge grew, or a new third packet may have appeared).
+    """
+
+    def __init__(self, quot: Quotient, max_states: int | None = None) -> None:
+        if len(quot.roster) != 3:
+            raise UserError("--robots", f"--knowledge-sets checks three robots, got {len(quot.roster)}")
+        self.q, self.m = quot, quot.m
+        self.max_states = max_states
+        self.cores: dict[tuple[int, int], dict[tuple[Core, Core], list]] = {p: {} for p in PAIRS}
+        self.partners: dict[tuple[int, int], dict[Core, set[Core]]] = {
+            (r, s): {} for r in range(3) for s in range(3) if r != s}
+        self._by_side: dict[tuple, set[tuple[Core, Core]]] = {}   # (pair, side, core) -> pair cores
+        self.work: deque[tuple[tuple[int, int], tuple[Core, Core]]] = deque()
+        self._queued: set = set()
+        self.states = _Table()       # controller states without memory
+        self.memories = _Table()
+        self._split_memo: dict[int, tuple[int, int]] = {}
+        self._join_memo: dict[tuple[int, int], int] = {}
+        self._outs_memo: dict[int, list[tuple[Key, Know]]] = {}
+        self._viol_memo: dict[tuple, list[Violation]] = {}
+        # per pair core: the knowledge of each side expanded, and per third packet the outcomes
+        # of both sides found with the successor knowledge reaching each (see expand)
+        self._done: dict[tuple, list] = {}
+        self.expansions = self.transitions = self.count = 0
+        self.complete = True
+        self.violation: AbstractViolation | None = None
+
+    # ----- robot states: core and knowledge -----
+    def split(self, rid: int) -> tuple[int, int]:
+        """A canonical RobotState id as (its state without memory, its memory), interned."""
+        hit = self._split_memo.get(rid)
+        if hit is None:
+            st = self.m._rs.items[rid]
+            hit = self._split_memo[rid] = (self.states.add(replace(st, memory=())), self.memories.add(st.memory))
+        return hit
+
+    def join(self, sid: int, mid: int) -> int:
+        """The inverse of :meth:`split` (canonical forms are per field, so joining is exact)."""
+        k = (sid, mid)
+        hit = self._join_memo.get(k)
+        if hit is None:
+            hit = self._join_memo[k] = self.m._rs.add(replace(self.states.items[sid], memory=self.memories.items[mid]))
+        return hit
+
+    def _outs(self, n: int, x: Core, know: Know, got: int) -> list[tuple[Key, Know]]:
+        """Robot index n's outcomes from core x with knowledge ``know`` and delivery ``got``: per
+        outcome (successor state id, sensed code if it moves, packet, moved, sends, cell entered,
+        the monitor's verdict code on it) and the successor knowledge."""
+        q = self.q
+        pk = (n, self.join(x[0], know[0]), x[1], got, know[1])
+        p = q._pmemo.get(pk)
+        if p is None:
+            p = q._pmemo[pk] = q._part(*pk)
+        hit = self._outs_memo.get(p)
+        if hit is None:
+            part = q._parts.items[p]
+            why = dict(part.why)
+            hit = []
+            for o in part.outs:
+                sid, mid = self.split(o.rid)
+                verdict = why.get(o.cell, 0) if o.moved else 0
+                hit.append(((sid, o.scode, o.pid, o.moved, o.sends, o.cell, verdict), (mid, part.row)))
+            self._outs_memo[p] = hit
+        return hit
+
+    # ----- the sets -----
+    def _queue(self, pair: tuple[int, int], key: tuple[Core, Core]) -> None:
+        t = (pair, key)
+        if t not in self._queued:
+            self._queued.add(t)
+            self.work.append(t)
+
+    def add(self, pair: tuple[int, int], xa: Core, xb: Core, ka: set[Know] | frozenset, kb: set[Know] | frozenset,
+            depth: int) -> None:
+        """Add knowledge to pair core (xa, xb) of ``pair`` (creating it); queue what changed."""
+        key = (xa, xb)
+        ent = self.cores[pair].get(key)
+        if ent is None:
+            if self.max_states is not None and self.count >= self.max_states:
+                self.complete = False
+                return
+            ent = self.cores[pair][key] = [set(), set(), depth]
+            self.count += 1
+            self._link(pair, xa, xb)
+        na, nb = len(ent[0]), len(ent[1])
+        ent[0] |= ka
+        ent[1] |= kb
+        if len(ent[0]) != na or len(ent[1]) != nb:
+            self._queue(pair, key)
+
+    def _link(self, pair: tuple[int, int], xa: Core, xb: Core) -> None:
+        """Record a new pair core: xb is now a possible third robot for the pair cores of {a, c}
+        holding xa (and xa for those of {b, c} holding xb); queue them for its packet."""
+        a, b = pair
+        key = (xa, xb)
+        self.partners[(a, b)].setdefault(xa, set()).add(xb)
+        self.partners[(b, a)].setdefault(xb, set()).add(xa)
+        self._by_side.setdefault((pair, 0, xa), set()).add(key)
+        self._by_side.setdefault((pair, 1, xb), set()).add(key)
+        c = 3 - a - b
+        for r, xr, other in ((a, xa, xb), (b, xb, xa)):
+            if other[2] == NONE:
+                continue  # it sends nothing: no new third packet
+            pp = (r, c) if r < c else (c, r)
+            for k2 in tuple(self._by_side.get((pp, 0 if r < c else 1, xr), ())):
+                self._queue(pp, k2)
+
+    def third_packets(self, pair: tuple[int, int], key: tuple[Core, Core]) -> list[int]:
+        """NONE and the packet of every core of the third robot seen with both sides."""
+        a, b = pair
+        k = 3 - a - b
+        xa, xb = key
+        with_b = self.partners[(b, k)].get(xb, set())
+        qs = {xk[2] for xk in self.partners[(a, k)].get(xa, ()) if xk[2] != NONE and xk in with_b}
+        return [NONE, *sorted(qs)]
+
+    # ----- the pair tick -----
+    def expand(self, pair: tuple[int, int], key: tuple[Core, Core]) -> list[Violation]:
+        """Every resolution of pair core ``key`` with its knowledge and third packets that was not
+        expanded before; the successors added, the first violation returned.
+
+        Incremental: per third packet q the outcomes of both sides found so far are kept
+        (``_done``) with the successor knowledge that reaches each; only the knowledge added since
+        is resolved again, and a pair of outcomes is added again only with what it gained (all of
+        it, when one of the two outcomes is new)."""
+        a, b = pair
+        k = 3 - a - b
+        roster, sdec = self.m.roster, self.m._sdec
+        xa, xb = key
+        ka, kb, depth = self.cores[pair][key]
+        done = self._done.get((pair, key))
+        if done is None:
+            done = self._done[(pair, key)] = [set(), set(), {}]
+        new_a, new_b = tuple(ka - done[0]), tuple(kb - done[1])
+        old_a, old_b = tuple(done[0]), tuple(done[1])
+        done[0].update(new_a)
+        done[1].update(new_b)
+        ia, ib = roster[a], roster[b]
+        before = {ia: sdec[xa[1]][0], ib: sdec[xb[1]][0]}
+        announced = {ia: self.states.items[xa[0]].announced, ib: self.states.items[xb[0]].announced}
+        for q in self.third_packets(pair, key):
+            sent = tuple((roster[n], pid) for n, pid in sorted(((a, xa[2]), (b, xb[2]), (k, q))) if pid != NONE)
+            dels = self.q._deliveries(sent)
+            seen = done[2].get(q)
+            if seen is None:  # a new third packet: everything held so far, resolved afresh
+                ra, rb = self._resolve(a, xa, old_a + new_a, dels[a]), self._resolve(b, xb, old_b + new_b, dels[b])
+                da, db = ra, rb
+                done[2][q] = (ra, rb)
+                fresh_a, fresh_b = set(ra), set(rb)
+            else:
+                ra, rb = seen
+                da = self._grow(ra, self._resolve(a, xa, new_a, dels[a]))
+                db = self._grow(rb, self._resolve(b, xb, new_b, dels[b]))
+                fresh_a, fresh_b = da.pop(None, set()), db.pop(None, set())
+            for oa, ob in self._pairs(ra, rb, da, db):
+                ga = ra[oa] if oa in fresh_a or ob in fresh_b else da.get(oa, EMPTY)
+                gb = rb[ob] if oa in fresh_a or ob in fresh_b else db.get(ob, EMPTY)
+                movers = [i for i, o in enumerate((oa, ob)) if o[3]]
+                for bits in product((False, True), repeat=len(movers)):
+                    stayed = {movers[x] for x in range(len(movers)) if bits[x]}
+                    na = (oa[0], xa[1], NONE) if 0 in stayed else (oa[0], oa[1], oa[2] if oa[4] else NONE)
+                    nb = (ob[0], xb[1], NONE) if 1 in stayed else (ob[0], ob[1], ob[2] if ob[4] else NONE)
+                    self.transitions += 1
+                    viols = self._violations(before, announced, (ia, ib), (na, nb), (oa, ob))
+                    if viols:
+                        return viols
+                    self.add(pair, na, nb, ga, gb, depth + 1)
+        return []
+
+    @staticmethod
+    def _grow(held: dict[Key, set[Know]], more: dict[Key, set[Know]]) -> dict:
+        """Merge ``more`` into ``held``; return what was gained per outcome, and under ``None``
+        the outcomes that are new."""
+        gained: dict = {None: set()}
+        for o, ks in more.items():
+            h = held.get(o)
+            if h is None:
+                held[o] = set(ks)
+                gained[o] = set(ks)
+                gained[None].add(o)
+                continue
+            g = ks - h
+            if g:
+                h |= g
+                gained[o] = g
+        return gained
+
+    @staticmethod
+    def _pairs(ra: dict, rb: dict, da: dict, db: dict):
+        """The outcome pairs (oa, ob) with something gained on either side (each once)."""
+        for oa in da:
+            for ob in rb:
+                yield oa, ob
+        for ob in db:
+            for oa in ra:
+                if oa not in da:
+                    yield oa, ob
+
+    def _resolve(self, n: int, x: Core, knows: tuple[Know, ...], gots: tuple[int, ...]) -> dict[Key, set[Know]]:
+        """Robot index n's outcomes over its knowledge and deliveries, each with the successor
+        knowledge that reaches it."""
+        out: dict[Key, set[Know]] = {}
+        for know in knows:
+            for g in gots:
+                for key, nk in self._outs(n, x, know, g):
+                    out.setdefault(key, set()).add(nk)
+        return out
+
+    def _violations(self, before, announced, ids, new, outs) -> list[Violation]:
+        after = {ids[0]: self.m._sdec[new[0][1]][0], ids[1]: self.m._sdec[new[1][1]][0]}
+        why = {i: WHY[o[6]] for i, o in zip(ids, outs) if after[i] != before[i]}
+        vk = (tuple(before.items()), tuple(after.items()), tuple(announced.items()), tuple(why.items()))
+        hit = self._viol_memo.get(vk)
+        if hit is None:
+            hit = self._viol_memo[vk] = check_tick(BASE, before, after, announced, {}, {}, why)
+        return hit
+
+    def run(self, progress: Callable[[int, int, int], None] | None = None) -> None:
+        """The fixpoint from the initial state (stops at the first violation).  Depths are
+        discovery depths (upper bounds on the tick a pair core is first reached)."""
+        m, q = self.m, self.q
+        ck = m.canon(m.initial())
+        if ck & M32 != m._multiset(()):  # pragma: no cover - nothing is in flight at tick 0
+            raise ValueError("knowledge sets: packets in flight in the initial state")
+        lm = m._lm.items[m._misc.items[(ck >> 32) & M32][0]]
+        xs, ks = [], []
+        for n, i in enumerate(m.roster):
+            sid, mid = self.split((ck >> m._sh_r[i]) & M32)
+            xs.append((sid, (ck >> m._sh_s[i]) & m._smask, NONE))
+            ks.append((mid, q._rows.add(lm[n]) if lm else 0))
+        for a, b in PAIRS:
+            self.add((a, b), xs[a], xs[b], {ks[a]}, {ks[b]}, 0)
+        last = 0.0
+        while self.work:
+            t = self.work.popleft()
+            self._queued.discard(t)
+            pair, key = t
+            self.expansions += 1
+            viols = self.expand(pair, key)
+            if viols:
+                ids = (m.roster[pair[0]], m.roster[pair[1]])
+                self.violation = AbstractViolation(ids, viols[0], self.cores[pair][key][2])
+                self.complete = False
+                return
+            if progress is not None and time.perf_counter() - last > 0.5:
+                last = time.perf_counter()
+                progress(self.count, len(self.work), self.cores[pair][key][2])
+
+    def knowledge(self) -> int:
+        """The knowledge held in all pair cores (both sides)."""
+        return sum(len(e[0]) + len(e[1]) for c in self.cores.values() for e in c.values())
+
+
+def validate_knowledge(opts: CheckOptions) -> None:
+    """The options the knowledge sets support (the quotient's: nothing late, no halts)."""
+    validate_pairwise(opts, "--knowledge-sets")
+
+
+def check_knowledge(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None
+                    ) -> CheckResult:
+    """The knowledge-set fixpoint of three robots on ``sc`` under ``opts``: ``complete`` and no
+    ``abstract_violation`` is a proof that no reachable transition violates an invariant."""
+    def solve(quot: Quotient) -> KnowledgeSets:
+        ks = KnowledgeSets(quot, opts.max_states)
+        ks.run(progress)
+        return ks
+
+    res, model, quot, ks = run_compositional(sc, opts, "--knowledge-sets", "knowledge sets", solve)
+    res.pair_classes = {f"MR{model.roster[a]}-MR{model.roster[b]}": len(ks.cores[(a, b)]) for a, b in PAIRS}
+    # states: the pair cores; transitions: the pair transitions (not comparable with the explicit
+    # search's resolutions); edges: the expansions
+    res.states, res.transitions, res.edges = ks.count, ks.transitions, ks.expansions
+    res.depth = max((e[2] for c in ks.cores.values() for e in c.values()), default=0)
+    res.complete = ks.complete
+    res.abstract_violation = str(ks.violation) if ks.violation else None
+    res.tables = {"knowledge": ks.knowledge(), "parts": len(quot._parts), "part_inputs": len(quot._pmemo),
+                  "states_without_memory": len(ks.states), "memories": len(ks.memories)}
+    res.peak_mib = peak_rss_mib()
+    return res
+
+
+def prove(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None
+          ) -> CheckResult:
+    """``fleet check --knowledge-sets``: the proof; if its over-approximation has a violating
+    transition, the explicit search (safety only, same bounds) decides, as for ``--pairwise``."""
+    res = check_knowledge(sc, opts, progress)
+    if res.abstract_violation is None:
+        return res
+    out = recheck_exactly(res, lambda: check(sc, replace(opts, liveness=False), progress),
+                          "knowledge sets, then explicit", res.abstract_violation)
+    out.pair_classes = res.pair_classes
+    return out
+
+
+__all__ = ["KnowledgeSets", "AbstractViolation", "check_knowledge", "prove", "validate_knowledge", "NONE"]
