@@ -43,12 +43,25 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from dataclasses import dataclass, replace
+from collections.abc import Callable
+from dataclasses import replace
 from itertools import product
-from typing import Callable
 
-from fleet.assurance.check import BASE, M32, CheckOptions, CheckResult, _Table, check, peak_rss_mib, recheck_exactly
-from fleet.assurance.pairwise import run_compositional, validate_pairwise
+from fleet.assurance.check import (
+    BASE,
+    M32,
+    CheckOptions,
+    CheckResult,
+    _Table,
+    check,
+    peak_rss_mib,
+    recheck_exactly,
+)
+from fleet.assurance.pairwise import (
+    AbstractViolation,
+    run_compositional,
+    validate_pairwise,
+)
 from fleet.assurance.quotient import WHY, Quotient
 from fleet.mission.scenario import Scenario
 from fleet.safety.monitor import Violation, check_tick
@@ -60,21 +73,6 @@ EMPTY: frozenset = frozenset()
 Core = tuple[int, int, int]     # (controller state id without memory, sensed code, packet id or NONE)
 Know = tuple[int, int]          # (memory id, monitor row id)
 Key = tuple                     # one outcome as the pair tick reads it (see KnowledgeSets._outs)
-
-
-@dataclass
-class AbstractViolation:
-    """A violating pair transition of the over-approximation (may be spurious)."""
-
-    pair: tuple[int, int]          # robot ids
-    violation: Violation
-    depth: int                     # the pair core's discovery depth (ticks from the start)
-
-    def __str__(self) -> str:
-        a, b = self.pair
-        v = self.violation
-        return (f"MR{a}-MR{b} (a pair core of depth {self.depth}): {v.kind}, robots "
-                f"{', '.join(f'MR{r}' for r in v.robots)} at {', '.join(map(str, v.cells))}")
 
 
 class KnowledgeSets:
@@ -323,7 +321,7 @@ class KnowledgeSets:
             viols = self.expand(pair, key)
             if viols:
                 ids = (m.roster[pair[0]], m.roster[pair[1]])
-                self.violation = AbstractViolation(ids, viols[0], self.cores[pair][key][2])
+                self.violation = AbstractViolation(ids, viols[0], self.cores[pair][key][2], "pair core")
                 self.complete = False
                 return
             if progress is not None and time.perf_counter() - last > 0.5:
@@ -376,4 +374,4 @@ def prove(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], 
     return out
 
 
-__all__ = ["KnowledgeSets", "AbstractViolation", "check_knowledge", "prove", "validate_knowledge", "NONE"]
+__all__ = ["NONE", "AbstractViolation", "KnowledgeSets", "check_knowledge", "prove", "validate_knowledge"]

@@ -60,11 +60,12 @@ class AbstractViolation:
     pair: tuple[int, int]          # robot ids
     violation: Violation
     depth: int                     # the pair class's discovery depth (ticks from the start)
+    what: str = "pair class"       # what the proof's sets hold ("pair core": knowledge.py)
 
     def __str__(self) -> str:
         a, b = self.pair
         v = self.violation
-        return (f"MR{a}-MR{b} (a pair class of depth {self.depth}): {v.kind}, robots "
+        return (f"MR{a}-MR{b} (a {self.what} of depth {self.depth}): {v.kind}, robots "
                 f"{', '.join(f'MR{r}' for r in v.robots)} at {', '.join(map(str, v.cells))}")
 
 

@@ -13,7 +13,14 @@ from contextlib import ExitStack
 import pytest
 
 import fleet.assurance.knowledge as knowledge_mod
-from fleet.assurance.check import M32, CheckOptions, Model, mutant_patches, replay_trace, suite_scenario
+from fleet.assurance.check import (
+    M32,
+    CheckOptions,
+    Model,
+    mutant_patches,
+    replay_trace,
+    suite_scenario,
+)
 from fleet.assurance.knowledge import PAIRS, KnowledgeSets, check_knowledge, prove
 from fleet.assurance.quotient import Quotient
 from fleet.cli import main as cli
