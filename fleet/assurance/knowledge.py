@@ -53,12 +53,11 @@ from fleet.assurance.check import (
     CheckOptions,
     CheckResult,
     _Table,
-    check,
     peak_rss_mib,
-    recheck_exactly,
 )
 from fleet.assurance.pairwise import (
     AbstractViolation,
+    decide,
     run_compositional,
     validate_pairwise,
 )
@@ -363,15 +362,9 @@ def check_knowledge(sc: Scenario, opts: CheckOptions, progress: Callable[[int, i
 
 def prove(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None
           ) -> CheckResult:
-    """``fleet check --knowledge-sets``: the proof; if its over-approximation has a violating
-    transition, the explicit search (safety only, same bounds) decides, as for ``--pairwise``."""
-    res = check_knowledge(sc, opts, progress)
-    if res.abstract_violation is None:
-        return res
-    out = recheck_exactly(res, lambda: check(sc, replace(opts, liveness=False), progress),
-                          "knowledge sets, then explicit", res.abstract_violation)
-    out.pair_classes = res.pair_classes
-    return out
+    """``fleet check --knowledge-sets``: the proof, decided as ``--pairwise``'s
+    (:func:`fleet.assurance.pairwise.decide`: a violating pair transition goes to the explicit search)."""
+    return decide(check_knowledge(sc, opts, progress), sc, opts, progress)
 
 
 __all__ = ["NONE", "AbstractViolation", "KnowledgeSets", "check_knowledge", "prove", "validate_knowledge"]

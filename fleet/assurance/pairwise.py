@@ -387,18 +387,24 @@ def check_pairwise(sc: Scenario, opts: CheckOptions, progress: Callable[[int, in
     return res
 
 
-def prove(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None
-          ) -> CheckResult:
-    """``fleet check --pairwise``: the pairwise proof; if its over-approximation has a violating
-    transition, the explicit search (safety only, same bounds) decides: its result, with the
-    real shortest counterexample, when it finds one; else the pairwise result, inconclusive."""
-    res = check_pairwise(sc, opts, progress)
+def decide(res: CheckResult, sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None
+           ) -> CheckResult:
+    """A compositional proof's result, decided: as it is when no pair transition violates;
+    otherwise the explicit search (safety only, same bounds) decides: its result, with the real
+    shortest counterexample, when it finds one; else the proof's result, inconclusive."""
     if res.abstract_violation is None:
         return res
     out = recheck_exactly(res, lambda: check(sc, replace(opts, liveness=False), progress),
-                          "pairwise, then explicit", res.abstract_violation)
+                          f"{res.method}, then explicit", res.abstract_violation)
     out.pair_classes = res.pair_classes
     return out
 
 
-__all__ = ["Pairwise", "AbstractViolation", "check_pairwise", "prove", "validate_pairwise", "run_compositional"]
+def prove(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None
+          ) -> CheckResult:
+    """``fleet check --pairwise``: the pairwise proof, decided by :func:`decide`."""
+    return decide(check_pairwise(sc, opts, progress), sc, opts, progress)
+
+
+__all__ = ["Pairwise", "AbstractViolation", "check_pairwise", "decide", "prove", "validate_pairwise",
+           "run_compositional"]
