@@ -69,8 +69,11 @@ from fleet.wire.errors import UserError
 NONE = -1      # no packet: nothing sent at the previous tick (or withheld after a failed move)
 PAIRS = ((0, 1), (0, 2), (1, 2))
 EMPTY: frozenset = frozenset()
+_MISS = object()
+SETS_MIN = 1 << 16  # the interned knowledge sets kept before the first collection
+AUDITS = 256   # memo hits re-checked against the plain computation (KnowledgeSets._audit)
 Core = tuple[int, int, int]     # (controller state id without memory, sensed code, packet id or NONE)
-Know = tuple[int, int]          # (memory id, monitor row id)
+Know = int                      # id of (memory id, monitor row id) in KnowledgeSets.knows
 Key = tuple                     # one outcome as the pair tick reads it (see KnowledgeSets._outs)
 
 
@@ -82,7 +85,9 @@ class KnowledgeSets:
     again (their knowledge grew, or a new third packet may have appeared).
     """
 
-    def __init__(self, quot: Quotient, max_states: int | None = None) -> None:
+    def __init__(self, quot: Quotient, max_states: int | None = None, absorb: bool = True) -> None:
+        """``absorb``: under ``reach``, memoise the outcomes on the knowledge after the
+        deliveries (:meth:`_absorbed`); the fixpoint is the same, the work is less."""
         if len(quot.roster) != 3:
             raise UserError("--robots", f"--knowledge-sets checks three robots, got {len(quot.roster)}")
         self.q, self.m = quot, quot.m
@@ -95,13 +100,24 @@ class KnowledgeSets:
         self._queued: set = set()
         self.states = _Table()       # controller states without memory
         self.memories = _Table()
+        self.knows = _Table()        # knowledge: (memory id, monitor row id), named by one int
         self._split_memo: dict[int, tuple[int, int]] = {}
         self._join_memo: dict[tuple[int, int], int] = {}
         self._outs_memo: dict[int, list[tuple[Key, Know]]] = {}
+        # the absorbed inputs (see _absorbed): (knowledge, delivery) -> knowledge after the
+        # deliveries, and per (robot, core, that knowledge) its outcomes
+        self.absorb = absorb and quot.m.reach
+        self._absorb_memo: dict[int, int | None] = {}   # (know << 32) | delivery -> after
+        self._afters = _Table()   # knowledge after the deliveries: (memory, monitor row)
+        self._after_part: dict[tuple, dict[int, int]] = {}   # (n, core) -> after -> part
+        self.parts_computed = 0
+        self.audits_left = AUDITS if self.absorb else 0
         self._viol_memo: dict[tuple, list[Violation]] = {}
         # per pair core: the knowledge of each side expanded, and per third packet the outcomes
         # of both sides found with the successor knowledge reaching each (see expand)
         self._done: dict[tuple, list] = {}
+        self._sets: dict[frozenset, frozenset] = {EMPTY: EMPTY}   # see _intern
+        self._sets_limit = SETS_MIN
         self.expansions = self.transitions = self.count = 0
         self.complete = True
         self.violation: AbstractViolation | None = None
@@ -126,12 +142,70 @@ class KnowledgeSets:
     def _outs(self, n: int, x: Core, know: Know, got: int) -> list[tuple[Key, Know]]:
         """Robot index n's outcomes from core x with knowledge ``know`` and delivery ``got``: per
         outcome (successor state id, sensed code if it moves, packet, moved, sends, cell entered,
-        the monitor's verdict code on it) and the successor knowledge."""
+        the monitor's verdict code on it) and the successor knowledge.  The plain memo, on the
+        knowledge before the deliveries; under ``reach`` :meth:`_resolve` memoises on the
+        knowledge after them wherever :meth:`_absorbed` applies."""
         q = self.q
-        pk = (n, self.join(x[0], know[0]), x[1], got, know[1])
+        mid, row = self.knows.items[know]
+        pk = (n, self.join(x[0], mid), x[1], got, row)
         p = q._pmemo.get(pk)
         if p is None:
-            p = q._pmemo[pk] = q._part(*pk)
+            p = q._pmemo[pk] = self._compute(n, x, know, got)
+        return self._outs_of(p)
+
+    def _audit(self, n: int, x: Core, know: Know, got: int, p: int) -> None:
+        """Recompute a memo hit of :meth:`_outs` from the knowledge before the deliveries: the
+        first ``AUDITS`` hits check the lemma of :meth:`_absorbed` on the running step()."""
+        self.audits_left -= 1
+        mid, row = self.knows.items[know]
+        plain = self.q._part(n, self.join(x[0], mid), x[1], got, row)
+        if plain != p:
+            raise RuntimeError(
+                f"--knowledge-sets: robot MR{self.m.roster[n]}'s step() reads its delivery other than through "
+                "its memory (the lemma of KnowledgeSets._absorbed fails), so its memo is unsound here; "
+                "KnowledgeSets(absorb=False) computes without it")
+
+    def _compute(self, n: int, x: Core, know: Know, got: int) -> int:
+        """The part of robot index n from core x, knowledge ``know`` and delivery ``got``: the
+        real step() over every random branch and the monitor's verdicts (Quotient._part)."""
+        self.parts_computed += 1
+        mid, row = self.knows.items[know]
+        return self.q._part(n, self.join(x[0], mid), x[1], got, row)
+
+    def _absorbed(self, know: Know, got: int) -> int | None:
+        """The knowledge after delivery ``got``: (memory, monitor row), interned apart from the
+        tables of held knowledge (an id of ``_afters``); None where the shortcut below does not apply.
+
+        *Lemma.*  Under ``reach`` step() reads its delivery only through
+        :func:`robot_agent.memory.update_memory` (``receive``; ``accepted`` and ``rejected``
+        leave the tick's state and packet untouched), and the monitor only through
+        ``Ledger._absorb`` (its ``why_not`` reads the memory row, never the copies, under
+        ``reach``).  With nothing late every delivered packet is of tick k-1 (age 0 here), one
+        per sender, and newer than anything held (held ages are >= 1 at a tick's start), so
+        both replace the sender's entry by the delivered packet.  Hence a robot's part is a
+        function of its core and this knowledge after the deliveries: every knowledge of a pair
+        core that a delivery overwrites leads to one computation, not one each.  Anything else
+        (an age-0 entry already held, two packets of one sender) returns None: the plain memo.
+        Tested on the real step() and the mutants (tests/fleet/assurance/test_knowledge.py), the
+        fixpoint identical with and without it; and the first ``AUDITS`` memo hits of every run
+        are recomputed without it (:meth:`_audit`)."""
+        q, m = self.q, self.m
+        pks = [m._pk.items[pid] for pid in q._gots.items[got]]
+        if any(p.tick != 0 for p in pks) or len({p.sender for p in pks}) != len(pks):
+            return None
+        mid, rid = self.knows.items[know]
+        mem = dict(self.memories.items[mid])
+        row = dict(q._rows.items[rid])
+        for p in pks:
+            if (p.sender in mem and mem[p.sender].tick == 0) or (p.sender in row and row[p.sender][0] == 0):
+                return None
+            mem[p.sender] = p
+            row[p.sender] = (0, p.cell, p.next_cell, tuple(sorted(p.blocked)), True)
+        return self._afters.add((tuple(sorted(mem.items())), tuple(sorted(row.items()))))
+
+    def _outs_of(self, p: int) -> list[tuple[Key, Know]]:
+        """Part ``p``'s outcomes as the pair tick reads them, with the successor knowledge."""
+        q = self.q
         hit = self._outs_memo.get(p)
         if hit is None:
             part = q._parts.items[p]
@@ -140,7 +214,7 @@ class KnowledgeSets:
             for o in part.outs:
                 sid, mid = self.split(o.rid)
                 verdict = why.get(o.cell, 0) if o.moved else 0
-                hit.append(((sid, o.scode, o.pid, o.moved, o.sends, o.cell, verdict), (mid, part.row)))
+                hit.append(((sid, o.scode, o.pid, o.moved, o.sends, o.cell, verdict), self.knows.add((mid, part.row))))
             self._outs_memo[p] = hit
         return hit
 
@@ -160,14 +234,41 @@ class KnowledgeSets:
             if self.max_states is not None and self.count >= self.max_states:
                 self.complete = False
                 return
-            ent = self.cores[pair][key] = [set(), set(), depth]
+            ent = self.cores[pair][key] = [EMPTY, EMPTY, depth]
             self.count += 1
             self._link(pair, xa, xb)
-        na, nb = len(ent[0]), len(ent[1])
-        ent[0] |= ka
-        ent[1] |= kb
-        if len(ent[0]) != na or len(ent[1]) != nb:
+        grew = False
+        for side, more in ((0, ka), (1, kb)):
+            if not more <= ent[side]:
+                ent[side] = self._intern(ent[side] | more)
+                grew = True
+        if grew:
             self._queue(pair, key)
+
+    def _intern(self, s: set | frozenset) -> frozenset:
+        """One shared frozenset per distinct knowledge set: the sets of the pair cores and of
+        ``_done`` repeat (5-6x on 3x3-centre-n3 beta reach), and they are most of the memory.
+        Sets no longer held anywhere are dropped from the table when it doubles."""
+        f = frozenset(s)
+        hit = self._sets.get(f)
+        if hit is None:
+            hit = self._sets[f] = f
+            if len(self._sets) > self._sets_limit:
+                self._collect()
+        return hit
+
+    def _collect(self) -> None:
+        live: dict[frozenset, frozenset] = {EMPTY: EMPTY}
+        for c in self.cores.values():
+            for e in c.values():
+                live[e[0]] = e[0]
+                live[e[1]] = e[1]
+        for d in self._done.values():
+            for ra, rb in d[2].values():
+                for v in (*ra.values(), *rb.values()):
+                    live[v] = v
+        self._sets = live
+        self._sets_limit = max(2 * len(live), SETS_MIN)
 
     def _link(self, pair: tuple[int, int], xa: Core, xb: Core) -> None:
         """Record a new pair core: xb is now a possible third robot for the pair cores of {a, c}
@@ -211,11 +312,10 @@ class KnowledgeSets:
         ka, kb, depth = self.cores[pair][key]
         done = self._done.get((pair, key))
         if done is None:
-            done = self._done[(pair, key)] = [set(), set(), {}]
+            done = self._done[(pair, key)] = [EMPTY, EMPTY, {}]
         new_a, new_b = tuple(ka - done[0]), tuple(kb - done[1])
         old_a, old_b = tuple(done[0]), tuple(done[1])
-        done[0].update(new_a)
-        done[1].update(new_b)
+        done[0], done[1] = ka, kb
         ia, ib = roster[a], roster[b]
         before = {ia: sdec[xa[1]][0], ib: sdec[xb[1]][0]}
         announced = {ia: self.states.items[xa[0]].announced, ib: self.states.items[xb[0]].announced}
@@ -224,7 +324,8 @@ class KnowledgeSets:
             dels = self.q._deliveries(sent)
             seen = done[2].get(q)
             if seen is None:  # a new third packet: everything held so far, resolved afresh
-                ra, rb = self._resolve(a, xa, old_a + new_a, dels[a]), self._resolve(b, xb, old_b + new_b, dels[b])
+                ra = {o: self._intern(v) for o, v in self._resolve(a, xa, old_a + new_a, dels[a]).items()}
+                rb = {o: self._intern(v) for o, v in self._resolve(b, xb, old_b + new_b, dels[b]).items()}
                 da, db = ra, rb
                 done[2][q] = (ra, rb)
                 fresh_a, fresh_b = set(ra), set(rb)
@@ -248,21 +349,20 @@ class KnowledgeSets:
                     self.add(pair, na, nb, ga, gb, depth + 1)
         return []
 
-    @staticmethod
-    def _grow(held: dict[Key, set[Know]], more: dict[Key, set[Know]]) -> dict:
+    def _grow(self, held: dict[Key, frozenset[Know]], more: dict[Key, set[Know]]) -> dict:
         """Merge ``more`` into ``held``; return what was gained per outcome, and under ``None``
         the outcomes that are new."""
         gained: dict = {None: set()}
         for o, ks in more.items():
             h = held.get(o)
             if h is None:
-                held[o] = set(ks)
+                held[o] = self._intern(ks)
                 gained[o] = set(ks)
                 gained[None].add(o)
                 continue
             g = ks - h
             if g:
-                h |= g
+                held[o] = self._intern(h | g)
                 gained[o] = g
         return gained
 
@@ -281,9 +381,35 @@ class KnowledgeSets:
         """Robot index n's outcomes over its knowledge and deliveries, each with the successor
         knowledge that reaches it."""
         out: dict[Key, set[Know]] = {}
-        for know in knows:
+        if not self.absorb:
             for g in gots:
-                for key, nk in self._outs(n, x, know, g):
+                for know in knows:
+                    for key, nk in self._outs(n, x, know, g):
+                        out.setdefault(key, set()).add(nk)
+            return out
+        # the hot loop of the fixpoint: (knowledge, delivery) -> the knowledge after it (_absorbed)
+        # -> the part; knowledge that one delivery leaves alike has one set of outcomes
+        memo, parts = self._absorb_memo, self._after_part.setdefault((n, x[0], x[1]), {})
+        for g in gots:
+            afters = set()
+            for know in knows:
+                k = (know << 32) | g
+                after = memo.get(k, _MISS)
+                if after is _MISS:
+                    after = memo[k] = self._absorbed(know, g)
+                if after is None:
+                    outs = self._outs(n, x, know, g)
+                elif after in afters:
+                    continue
+                else:
+                    afters.add(after)
+                    p = parts.get(after)
+                    if p is None:
+                        p = parts[after] = self._compute(n, x, know, g)
+                    elif self.audits_left > 0:
+                        self._audit(n, x, know, g, p)
+                    outs = self._outs_of(p)
+                for key, nk in outs:
                     out.setdefault(key, set()).add(nk)
         return out
 
@@ -308,7 +434,7 @@ class KnowledgeSets:
         for n, i in enumerate(m.roster):
             sid, mid = self.split((ck >> m._sh_r[i]) & M32)
             xs.append((sid, (ck >> m._sh_s[i]) & m._smask, NONE))
-            ks.append((mid, q._rows.add(lm[n]) if lm else 0))
+            ks.append(self.knows.add((mid, q._rows.add(lm[n]) if lm else 0)))
         for a, b in PAIRS:
             self.add((a, b), xs[a], xs[b], {ks[a]}, {ks[b]}, 0)
         last = 0.0
@@ -337,12 +463,13 @@ def validate_knowledge(opts: CheckOptions) -> None:
     validate_pairwise(opts, "--knowledge-sets")
 
 
-def check_knowledge(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None
-                    ) -> CheckResult:
+def check_knowledge(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None,
+                    absorb: bool = True) -> CheckResult:
     """The knowledge-set fixpoint of three robots on ``sc`` under ``opts``: ``complete`` and no
-    ``abstract_violation`` is a proof that no reachable transition violates an invariant."""
+    ``abstract_violation`` is a proof that no reachable transition violates an invariant.
+    ``absorb=False``: without the memo on the knowledge after the deliveries (a baseline)."""
     def solve(quot: Quotient) -> KnowledgeSets:
-        ks = KnowledgeSets(quot, opts.max_states)
+        ks = KnowledgeSets(quot, opts.max_states, absorb)
         ks.run(progress)
         return ks
 
@@ -354,7 +481,7 @@ def check_knowledge(sc: Scenario, opts: CheckOptions, progress: Callable[[int, i
     res.depth = max((e[2] for c in ks.cores.values() for e in c.values()), default=0)
     res.complete = ks.complete
     res.abstract_violation = str(ks.violation) if ks.violation else None
-    res.tables = {"knowledge": ks.knowledge(), "parts": len(quot._parts), "part_inputs": len(quot._pmemo),
+    res.tables = {"knowledge": ks.knowledge(), "parts": len(quot._parts), "part_inputs": ks.parts_computed,
                   "states_without_memory": len(ks.states), "memories": len(ks.memories)}
     res.peak_mib = peak_rss_mib()
     return res

@@ -13,7 +13,9 @@ the per-map caches):
 * ``pairwise`` (three-robot instances only): the compositional proof of
   :func:`fleet.assurance.pairwise.check_pairwise` (its states are pair classes; safety only);
 * ``knowledge`` (three-robot instances only): the pairwise knowledge sets of
-  :func:`fleet.assurance.knowledge.check_knowledge` (its states are pair cores; safety only).
+  :func:`fleet.assurance.knowledge.check_knowledge` (its states are pair cores; safety only);
+* ``knowledge-plain`` (three-robot instances only): the same fixpoint without the memo on the
+  knowledge after the deliveries (``absorb=False``): step() once per knowledge and delivery.
 
 Per instance and variant: states (classes for the lookahead variants), transitions, edges, depth,
 seconds (the checker's own wall time, :attr:`CheckResult.seconds`: the search, not the liveness
@@ -28,7 +30,7 @@ Checks (each failure is an error line on stderr and exit 1: it means a bug in th
 variants agree on the verdict (safe / violation / cut by ``--max-states``; when every variant is
 complete, also on whether some state cannot reach the goal, and a violation's shortest trace has
 one length), and the two lookahead variants, when both complete, agree exactly on states,
-transitions, edges, depth, goal and stuck counts.  The compositional proofs must never say safe where a
+transitions, edges, depth, goal and stuck counts (and so do the two knowledge-set variants).  The compositional proofs must never say safe where a
 search finds a violation (its verdict "proved" counts as safe; a violating pair transition, as
 inconclusive).  Exit 3 when they agree that a violation is reachable, else 0.  Nothing here
 asserts a speed.
@@ -42,6 +44,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass
+from functools import partial
 
 from fleet.assurance.check import (
     SUITE_MAPS,
@@ -63,9 +66,11 @@ VARIANTS: dict[str, dict] = {
     "canonical": {"lookahead": False},
     "pairwise": {},
     "knowledge": {},
+    "knowledge-plain": {},
 }
 BASELINE = "canonical"
-COMPOSITIONAL = {"pairwise": check_pairwise, "knowledge": check_knowledge}  # three-robot instances only
+COMPOSITIONAL = {"pairwise": check_pairwise, "knowledge": check_knowledge,  # three-robot instances only
+                 "knowledge-plain": partial(check_knowledge, absorb=False)}
 EXACT = ("states", "transitions", "edges", "depth", "goal_states", "stuck_states")
 
 
@@ -196,11 +201,14 @@ def disagreements(inst: Instance, runs: dict[str, list[dict]]) -> list[str]:
                     + ", ".join(f"{v} {rs[0]['trace_ticks']} ticks" for v, rs in runs.items()))
     if statuses == {0} and len({r["stuck_states"] > 0 for _, r in flat if r["stuck_states"] is not None}) > 1:
         errs.append(f"{inst.label}: liveness differs: " + ", ".join(f"{v} {verdict(rs[0])}" for v, rs in runs.items()))
-    a, b = runs["lookahead"][0], runs["unfactored"][0]
-    if a["complete"] and b["complete"]:
-        diff = [f"{k} {a[k]} vs {b[k]}" for k in EXACT if a[k] != b[k]]
-        if diff:
-            errs.append(f"{inst.label}: lookahead and unfactored differ: " + ", ".join(diff))
+    for one, two in (("lookahead", "unfactored"), ("knowledge", "knowledge-plain")):
+        if one not in runs or two not in runs:
+            continue
+        a, b = runs[one][0], runs[two][0]
+        if a["complete"] and b["complete"]:
+            diff = [f"{k} {a[k]} vs {b[k]}" for k in EXACT if a[k] != b[k]]
+            if diff:
+                errs.append(f"{inst.label}: {one} and {two} differ: " + ", ".join(diff))
     return errs
 
 

@@ -9,14 +9,18 @@ from __future__ import annotations
 
 import json
 from contextlib import ExitStack
+from dataclasses import replace
+from itertools import combinations
 
 import pytest
 
 import fleet.assurance.knowledge as knowledge_mod
 from fleet.assurance.check import (
+    HIGH,
     M32,
     CheckOptions,
     Model,
+    ScriptedRandom,
     mutant_patches,
     replay_trace,
     suite_scenario,
@@ -24,6 +28,8 @@ from fleet.assurance.check import (
 from fleet.assurance.knowledge import PAIRS, KnowledgeSets, check_knowledge, prove
 from fleet.assurance.quotient import Quotient
 from fleet.cli import main as cli
+from robot_agent.memory import update_memory
+from robot_agent.step import step
 from tests.fleet.assurance.test_pairwise import MUTANT_CASES, _exact_violates
 
 
@@ -66,7 +72,8 @@ def test_the_knowledge_sets_are_exactly_the_projections_of_the_reachable_states(
     index: dict[tuple, list] = {}
     for (a, b), cores in ks.cores.items():
         for (xa, xb), (ka, kb, _depth) in cores.items():
-            index.setdefault((a, b, xa[:2], xb[:2]), []).append((xa[2], xb[2], ka, kb))
+            index.setdefault((a, b, xa[:2], xb[:2]), []).append((xa[2], xb[2], {ks.knows.items[k] for k in ka},
+                                                                 {ks.knows.items[k] for k in kb}))
     exact: dict[tuple, tuple[set, set]] = {}
     for key in _canonical_states(m):
         sent = {}
@@ -123,14 +130,117 @@ def test_the_incremental_expansion_reaches_the_same_fixpoint_as_expanding_everyt
     full = Full(Quotient(Model(suite_scenario(name, 3), opts)))
     full.run()
 
-    def named(ks):  # ids differ between the runs: compare contents (states, memories, monitor rows)
-        rows = ks.q._rows.items
-        return {p: {(ks.states.items[xa[0]], xa[1:], ks.states.items[xb[0]], xb[1:]):
-                    (frozenset((ks.memories.items[m], rows[r]) for m, r in ka),
-                     frozenset((ks.memories.items[m], rows[r]) for m, r in kb))
-                    for (xa, xb), (ka, kb, _d) in c.items()} for p, c in ks.cores.items()}
-    assert named(inc) == named(full) and inc.knowledge() == full.knowledge() == knowledge
+    assert _named(inc) == _named(full) and inc.knowledge() == full.knowledge() == knowledge
     assert inc.transitions < full.transitions
+
+
+def _named(ks: KnowledgeSets) -> dict:
+    """The fixpoint by content (ids differ between runs): states, memories, monitor rows."""
+    rows = ks.q._rows.items
+    return {p: {(ks.states.items[xa[0]], xa[1:], ks.states.items[xb[0]], xb[1:]):
+                (frozenset((ks.memories.items[m], rows[r]) for m, r in map(ks.knows.items.__getitem__, ka)),
+                 frozenset((ks.memories.items[m], rows[r]) for m, r in map(ks.knows.items.__getitem__, kb)))
+                for (xa, xb), (ka, kb, _d) in c.items()} for p, c in ks.cores.items()}
+
+
+@pytest.mark.parametrize("name,shield,knowledge", [("2x2", "beta", 280), ("3x3-centre", "alpha", 3238),
+                                                   ("t-junction", "beta", 16421)])
+def test_memoising_on_the_knowledge_after_the_deliveries_changes_nothing_but_the_work(name, shield, knowledge):
+    """KnowledgeSets._absorbed (reach): the fixpoint, content for content, is the one of the plain
+    memo on (knowledge, delivery), with fewer parts computed and fewer step() calls."""
+    opts = CheckOptions(shield=shield, completeness="reach", liveness=False)
+    runs = {}
+    for absorb in (True, False):
+        ks = KnowledgeSets(Quotient(Model(suite_scenario(name, 3), opts)), absorb=absorb)
+        ks.audits_left = 0  # the work alone (the audit recomputes hits: test below)
+        ks.run()
+        assert ks.complete and ks.violation is None and ks.absorb == absorb
+        runs[absorb] = ks
+    fast, plain = runs[True], runs[False]
+    assert _named(fast) == _named(plain) and fast.knowledge() == plain.knowledge() == knowledge
+    assert fast.transitions == plain.transitions and fast.expansions == plain.expansions
+    assert fast.parts_computed < plain.parts_computed == len(plain.q._pmemo)
+    assert fast.m.step_calls < plain.m.step_calls
+
+
+def test_the_audit_stops_a_run_whose_step_reads_its_delivery_directly(monkeypatch):
+    """A step() that reads more than the memory after its deliveries (here: it flags its packet as
+    waiting by the parity of the ages it held before them) breaks the memo's lemma; the audit of the
+    first memo hits recomputes them and refuses to go on.  The same run without the memo is
+    the plain computation, and the real step() passes the audit."""
+    import robot_agent.step as step_mod
+    real = step_mod.step
+    opts = CheckOptions(shield="beta", completeness="reach", liveness=False)
+    ok = KnowledgeSets(Quotient(Model(suite_scenario("2x2", 3), opts)))
+    ok.run()
+    assert ok.complete and ok.audits_left == 0  # every audit was spent, and passed
+
+    def reads_inbox(cfg, state, inbox, sensed, rng, news=step_mod.NO_NEWS):
+        res = real(cfg, state, inbox, sensed, rng, news)
+        odd = sum(state.tick - 1 - p.tick for _s, p in state.memory) % 2 == 1
+        return replace(res, packet=replace(res.packet, waiting=odd))
+    monkeypatch.setattr("fleet.assurance.check.step", reads_inbox)
+    bad = KnowledgeSets(Quotient(Model(suite_scenario("2x2", 3), opts)))
+    with pytest.raises(RuntimeError, match="reads its delivery other than through its memory"):
+        bad.run()
+    plain = KnowledgeSets(Quotient(Model(suite_scenario("2x2", 3), opts)), absorb=False)
+    plain.run()
+    assert plain.complete and plain.knowledge() != ok.knowledge()
+
+
+def test_under_strict_nothing_is_memoised_on_the_knowledge_after_the_deliveries():
+    """Strict robots read the inbox itself (its completeness), so the shortcut is off."""
+    ks = KnowledgeSets(Quotient(Model(suite_scenario("2x2", 3), CheckOptions(shield="beta", completeness="strict",
+                                                                              liveness=False))))
+    ks.run()
+    assert not ks.absorb and not ks._absorb_memo and ks.parts_computed == len(ks.q._pmemo)
+
+
+def _concrete_states(m: Model, limit: int) -> list:
+    """Reachable concrete joint states, breadth first, one per canonical state, up to ``limit``."""
+    j0 = m.initial()
+    seen, out, frontier = {m.canon(j0)}, [j0], [j0]
+    while frontier and len(out) < limit:
+        nxt = []
+        for j in frontier:
+            for o in m.successors(j):
+                c = m.canon(o.joint)
+                if c not in seen and len(out) < limit:
+                    seen.add(c)
+                    out.append(o.joint)
+                    nxt.append(o.joint)
+        frontier = nxt
+    return out
+
+
+@pytest.mark.parametrize("shield,mutant", [("beta", None), ("alpha", None), ("beta", "no-widening"),
+                                           ("beta", "ignore-next")])
+def test_under_reach_step_reads_its_delivery_only_through_its_memory(shield, mutant):
+    """The lemma behind KnowledgeSets._absorbed, on the real (or mutant) step(): from reachable
+    states of 3x3-centre-n3 under reach, for every robot, every subset of the packets due to it
+    and several draw scripts, step() on the delivery equals step() on no delivery from the state
+    whose memory already absorbed it (update_memory), in everything but the ``inbox`` and
+    ``rejected`` it reports."""
+    opts = CheckOptions(shield=shield, completeness="reach", mutant=mutant, liveness=False)
+    with ExitStack() as stack:
+        for p in mutant_patches(mutant):
+            stack.enter_context(p)
+        m = Model(suite_scenario("3x3-centre", 3), opts)
+        compared = 0
+        for j in _concrete_states(m, 300):
+            for i in m.roster:
+                due = [p for at, r, p in j.pending if at == j.k and r == i]
+                cfg, st = m.cfgs[i], j.robots[i]
+                for n in range(len(due) + 1):
+                    for got in combinations(due, n):
+                        after = replace(st, memory=update_memory(cfg.others, cfg.start_cells, st.tick, st.memory,
+                                                                 got)[0])
+                        for script in ((), (HIGH,), (HIGH, HIGH), (0.0, HIGH, HIGH)):
+                            a = step(cfg, st, list(got), j.sensed[i], ScriptedRandom(script))
+                            b = step(cfg, after, [], j.sensed[i], ScriptedRandom(script))
+                            assert replace(a, inbox={}, rejected=()) == replace(b, inbox={}, rejected=())
+                            compared += 1
+    assert compared > 3000
 
 
 def test_split_and_join_are_inverse():

@@ -28,7 +28,7 @@ def test_json_of_one_tiny_instance(capsys) -> None:
     assert (row["instance"], row["shield"], row["completeness"], row["agree"]) == ("2x2-n2", "alpha", "strict", True)
     v = row["variants"]
     assert set(v) == {"lookahead", "unfactored", "canonical"}  # pairwise, knowledge: three robots only
-    assert set(VARIANTS) == set(v) | {"pairwise", "knowledge"}
+    assert set(VARIANTS) == set(v) | {"pairwise", "knowledge", "knowledge-plain"} == set(v) | set(COMPOSITIONAL)
     assert all(v["lookahead"][k] == v["unfactored"][k] for k in COUNTS)
     assert (v["lookahead"]["states"], v["canonical"]["states"]) == (191, 528)  # pinned in tests/fleet/assurance
     for x in v.values():
@@ -53,6 +53,8 @@ def test_three_robots_add_the_pairwise_proof(capsys) -> None:
     assert v["pairwise"]["states"] == 1446 + 1318 + 1220 and v["pairwise"]["verdict"] == "safe (no liveness)"
     assert v["lookahead"]["states"] == 19_646 and v["pairwise"]["speedup"] > 0
     assert v["knowledge"]["states"] == 14 + 13 + 15 and v["knowledge"]["verdict"] == "safe (no liveness)"
+    assert all(v["knowledge-plain"][k] == v["knowledge"][k] for k in COUNTS)
+    assert v["knowledge"]["step_calls"] < v["knowledge-plain"]["step_calls"]  # the memo after the deliveries
 
 
 def test_a_pairwise_proof_of_a_violated_instance_is_an_error() -> None:
@@ -83,6 +85,9 @@ def test_disagreements_are_reported() -> None:
     assert any("liveness differs" in e for e in disagreements(inst, {**same, "canonical": [_run(stuck_states=2)]}))
     cut = _run(states=5, complete=False, exit_status=1)  # a cut search is not compared count by count
     assert disagreements(inst, {**same, "unfactored": [cut]}) == []
+    knows = {**same, "knowledge": [_run(stuck_states=None)], "knowledge-plain": [_run(stuck_states=None, depth=4)]}
+    (e,) = disagreements(Instance("2x2", 3, "beta", "reach"), knows)
+    assert "knowledge and knowledge-plain differ" in e and "depth 3 vs 4" in e
 
 
 @pytest.mark.parametrize("spec, field", [
