@@ -71,7 +71,8 @@ PAIRS = ((0, 1), (0, 2), (1, 2))
 EMPTY: frozenset = frozenset()
 _MISS = object()
 SETS_MIN = 1 << 16  # the interned knowledge sets kept before the first collection
-AUDITS = 256   # memo hits re-checked against the plain computation (KnowledgeSets._audit)
+AUDIT_FIRST = 256   # merged parts re-checked against the plain computation (KnowledgeSets._merged),
+AUDIT_EVERY = 256   # then one in this many
 Core = tuple[int, int, int]     # (controller state id without memory, sensed code, packet id or NONE)
 Know = int                      # id of (memory id, monitor row id) in KnowledgeSets.knows
 Key = tuple                     # one outcome as the pair tick reads it (see KnowledgeSets._outs)
@@ -111,7 +112,9 @@ class KnowledgeSets:
         self._afters = _Table()   # knowledge after the deliveries: (memory, monitor row)
         self._after_part: dict[tuple, dict[int, int]] = {}   # (n, core) -> after -> part
         self.parts_computed = 0
-        self.audits_left = AUDITS if self.absorb else 0
+        # the audit of merged parts (_merged): the first ones, then a sample through the run
+        self.audit_first, self.audit_every = AUDIT_FIRST, AUDIT_EVERY
+        self.merges = self.audited = 0
         self._viol_memo: dict[tuple, list[Violation]] = {}
         # per pair core: the knowledge of each side expanded, and per third packet the outcomes
         # of both sides found with the successor knowledge reaching each (see expand)
@@ -153,17 +156,26 @@ class KnowledgeSets:
             p = q._pmemo[pk] = self._compute(n, x, know, got)
         return self._outs_of(p)
 
+    def _merged(self, n: int, x: Core, know: Know, got: int, p: int) -> None:
+        """A (knowledge, delivery) seen for the first time whose knowledge after the deliveries
+        already has part ``p``, computed from another knowledge: the memo's one step of trust.
+        The first ``audit_first`` of them and every ``audit_every``-th one after are audited."""
+        self.merges += 1
+        every = self.audit_every
+        if self.merges <= self.audit_first or (every and self.merges % every == 0):
+            self._audit(n, x, know, got, p)
+
     def _audit(self, n: int, x: Core, know: Know, got: int, p: int) -> None:
-        """Recompute a memo hit of :meth:`_outs` from the knowledge before the deliveries: the
-        first ``AUDITS`` hits check the lemma of :meth:`_absorbed` on the running step()."""
-        self.audits_left -= 1
+        """Recompute a merged part from the knowledge before the deliveries, the real step() and
+        the monitor (the whole part: outcomes, verdicts, row); stop if it differs."""
+        self.audited += 1
         mid, row = self.knows.items[know]
         plain = self.q._part(n, self.join(x[0], mid), x[1], got, row)
         if plain != p:
             raise RuntimeError(
-                f"--knowledge-sets: robot MR{self.m.roster[n]}'s step() reads its delivery other than through "
-                "its memory (the lemma of KnowledgeSets._absorbed fails), so its memo is unsound here; "
-                "KnowledgeSets(absorb=False) computes without it")
+                f"--knowledge-sets: robot MR{self.m.roster[n]}'s step() or the monitor reads a memory entry that "
+                "a delivery overwrites (the lemma of KnowledgeSets._absorbed fails), so its memo is unsound "
+                "here; KnowledgeSets(absorb=False) computes without it")
 
     def _compute(self, n: int, x: Core, know: Know, got: int) -> int:
         """The part of robot index n from core x, knowledge ``know`` and delivery ``got``: the
@@ -182,13 +194,15 @@ class KnowledgeSets:
         ``Ledger._absorb`` (its ``why_not`` reads the memory row, never the copies, under
         ``reach``).  With nothing late every delivered packet is of tick k-1 (age 0 here), one
         per sender, and newer than anything held (held ages are >= 1 at a tick's start), so
-        both replace the sender's entry by the delivered packet.  Hence a robot's part is a
-        function of its core and this knowledge after the deliveries: every knowledge of a pair
-        core that a delivery overwrites leads to one computation, not one each.  Anything else
-        (an age-0 entry already held, two packets of one sender) returns None: the plain memo.
-        Tested on the real step() and the mutants (tests/fleet/assurance/test_knowledge.py), the
-        fixpoint identical with and without it; and the first ``AUDITS`` memo hits of every run
-        are recomputed without it (:meth:`_audit`)."""
+        both replace the sender's entry by the delivered packet, and neither reads the entry
+        replaced.  Hence a robot's part is a function of its core and this knowledge after the
+        deliveries (which determines the delivery: its age-0 entries), and knowledge that
+        differs only in entries a delivery overwrites leads to one computation, not one each.
+        Anything else (an age-0 entry already held, two packets of one sender; neither occurs
+        with nothing late) returns None: the plain memo.  Tested: this is the canonical form of
+        update_memory's and the Ledger's result, every merge of several instances and mutants
+        recomputed without it, the fixpoints identical (tests/fleet/assurance/test_knowledge.py);
+        and every run recomputes a sample of the parts it merges (:meth:`_merged`)."""
         q, m = self.q, self.m
         pks = [m._pk.items[pid] for pid in q._gots.items[got]]
         if any(p.tick != 0 for p in pks) or len({p.sender for p in pks}) != len(pks):
@@ -395,19 +409,22 @@ class KnowledgeSets:
             for know in knows:
                 k = (know << 32) | g
                 after = memo.get(k, _MISS)
-                if after is _MISS:
+                fresh = after is _MISS  # a new (knowledge, delivery): its after determines the delivery
+                if fresh:
                     after = memo[k] = self._absorbed(know, g)
                 if after is None:
                     outs = self._outs(n, x, know, g)
                 elif after in afters:
+                    if fresh:
+                        self._merged(n, x, know, g, parts[after])
                     continue
                 else:
                     afters.add(after)
                     p = parts.get(after)
                     if p is None:
                         p = parts[after] = self._compute(n, x, know, g)
-                    elif self.audits_left > 0:
-                        self._audit(n, x, know, g, p)
+                    elif fresh:
+                        self._merged(n, x, know, g, p)
                     outs = self._outs_of(p)
                 for key, nk in outs:
                     out.setdefault(key, set()).add(nk)
@@ -482,6 +499,7 @@ def check_knowledge(sc: Scenario, opts: CheckOptions, progress: Callable[[int, i
     res.complete = ks.complete
     res.abstract_violation = str(ks.violation) if ks.violation else None
     res.tables = {"knowledge": ks.knowledge(), "parts": len(quot._parts), "part_inputs": ks.parts_computed,
+                  "merged_inputs": ks.merges, "audited": ks.audited,
                   "states_without_memory": len(ks.states), "memories": len(ks.memories)}
     res.peak_mib = peak_rss_mib()
     return res

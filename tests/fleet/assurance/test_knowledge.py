@@ -152,40 +152,112 @@ def test_memoising_on_the_knowledge_after_the_deliveries_changes_nothing_but_the
     runs = {}
     for absorb in (True, False):
         ks = KnowledgeSets(Quotient(Model(suite_scenario(name, 3), opts)), absorb=absorb)
-        ks.audits_left = 0  # the work alone (the audit recomputes hits: test below)
+        ks.audit_first = ks.audit_every = 0  # the work alone (the audit recomputes merges: tests below)
         ks.run()
-        assert ks.complete and ks.violation is None and ks.absorb == absorb
+        assert ks.complete and ks.violation is None and ks.absorb == absorb and ks.audited == 0
         runs[absorb] = ks
     fast, plain = runs[True], runs[False]
     assert _named(fast) == _named(plain) and fast.knowledge() == plain.knowledge() == knowledge
     assert fast.transitions == plain.transitions and fast.expansions == plain.expansions
-    assert fast.parts_computed < plain.parts_computed == len(plain.q._pmemo)
+    assert fast.merges > 0 and fast.parts_computed < plain.parts_computed == len(plain.q._pmemo)
     assert fast.m.step_calls < plain.m.step_calls
 
 
-def test_the_audit_stops_a_run_whose_step_reads_its_delivery_directly(monkeypatch):
-    """A step() that reads more than the memory after its deliveries (here: it flags its packet as
-    waiting by the parity of the ages it held before them) breaks the memo's lemma; the audit of the
-    first memo hits recomputes them and refuses to go on.  The same run without the memo is
-    the plain computation, and the real step() passes the audit."""
+def _audit_all(name: str, shield: str, mutant: str | None = None, max_states: int | None = None) -> KnowledgeSets:
+    """The fixpoint under reach with every merge of the memo recomputed without it."""
+    opts = CheckOptions(shield=shield, completeness="reach", mutant=mutant, liveness=False)
+    with ExitStack() as stack:
+        for p in mutant_patches(mutant):
+            stack.enter_context(p)
+        ks = KnowledgeSets(Quotient(Model(suite_scenario(name, 3), opts)), max_states)
+        ks.audit_every = 1
+        ks.run()
+    return ks
+
+
+@pytest.mark.parametrize("name,shield,mutant,max_states,merges", [
+    ("2x2", "beta", None, None, 146), ("t-junction", "beta", None, None, 11557),
+    ("3x3-centre", "alpha", None, None, 2967), ("3x3-centre", "beta", None, 600, 13101),
+    ("2x3", "beta", None, 600, 7920), ("t-junction", "beta", "no-widening", None, 55),
+    ("2x2", "beta", "ignore-next", None, 146)])
+def test_every_merge_of_the_memo_is_the_plain_computation(name, shield, mutant, max_states, merges):
+    """The lemma of KnowledgeSets._absorbed where it is used: every (knowledge, delivery) whose part
+    the memo takes from another knowledge, recomputed from its own knowledge with the real (or
+    mutant) step() and the monitor, gives the same part (outcomes, verdicts, monitor row).  The
+    instances include 3x3-centre-n3 and 2x3-n3 beta reach (the first 600 pair cores: trajectories,
+    yields, blocked sets)."""
+    ks = _audit_all(name, shield, mutant, max_states)
+    assert ks.audited == ks.merges == merges
+
+
+def test_the_knowledge_after_the_deliveries_is_what_update_memory_and_the_ledger_make():
+    """KnowledgeSets._absorbed, entry by entry: for every (knowledge, delivery) of the T-junction-n3
+    beta reach fixpoint, its result is exactly the canonical form of the robot's memory after
+    robot_agent.memory.update_memory and of the monitor's row after Ledger.begin (so the memo
+    key is neither coarser nor finer than the state step() and the monitor go on from)."""
+    from fleet.assurance.check import BASE
+    ks = _fixpoint("t-junction", "beta", "reach")
+    m, q = ks.m, ks.q
+    checked = 0
+    for k, after in ks._absorb_memo.items():
+        know, got = k >> 32, k & M32
+        mid, row = ks.knows.items[know]
+        packets = [m._concrete_packet(pid, BASE) for pid in q._gots.items[got]]
+        mem = tuple((s, replace(p, tick=BASE - 1 - p.tick)) for s, p in ks.memories.items[mid])
+        for n, i in enumerate(m.roster):  # the receiver: not a sender of the delivery, holding no entry of itself
+            if any(p.sender == i for p in packets) or any(s == i for s, _p in mem):
+                continue
+            cfg = m.cfgs[i]
+            new = update_memory(cfg.others, cfg.start_cells, BASE, mem, packets)[0]
+            want_mem = tuple((s, replace(p, tick=BASE - 1 - p.tick)) for s, p in new)
+            led = q._ledger(i, row, packets)
+            want_row = m._clrow(led.mem[i], BASE, {})
+            if set(dict(q._rows.items[row])) == set(dict(want_row)):
+                assert ks._afters.items[after] == (want_mem, want_row)
+                checked += 1
+    assert checked > 1000
+
+
+def test_the_audit_stops_a_run_whose_step_reads_an_overwritten_entry(monkeypatch):
+    """A step() that reads an entry its delivery overwrites (here: it flags its packet as waiting by
+    the parity of the ages it held before the deliveries) breaks the memo's lemma; the audit of the
+    merged parts recomputes them and refuses to go on.  The real step() passes the audit."""
     import robot_agent.step as step_mod
     real = step_mod.step
     opts = CheckOptions(shield="beta", completeness="reach", liveness=False)
     ok = KnowledgeSets(Quotient(Model(suite_scenario("2x2", 3), opts)))
     ok.run()
-    assert ok.complete and ok.audits_left == 0  # every audit was spent, and passed
+    assert ok.complete and ok.audited == min(ok.merges, knowledge_mod.AUDIT_FIRST) + max(
+        0, ok.merges - knowledge_mod.AUDIT_FIRST) // knowledge_mod.AUDIT_EVERY and ok.audited > 0
 
-    def reads_inbox(cfg, state, inbox, sensed, rng, news=step_mod.NO_NEWS):
+    def reads_old(cfg, state, inbox, sensed, rng, news=step_mod.NO_NEWS):
         res = real(cfg, state, inbox, sensed, rng, news)
         odd = sum(state.tick - 1 - p.tick for _s, p in state.memory) % 2 == 1
         return replace(res, packet=replace(res.packet, waiting=odd))
-    monkeypatch.setattr("fleet.assurance.check.step", reads_inbox)
+    monkeypatch.setattr("fleet.assurance.check.step", reads_old)
     bad = KnowledgeSets(Quotient(Model(suite_scenario("2x2", 3), opts)))
-    with pytest.raises(RuntimeError, match="reads its delivery other than through its memory"):
+    with pytest.raises(RuntimeError, match="reads a memory entry that a delivery overwrites"):
         bad.run()
     plain = KnowledgeSets(Quotient(Model(suite_scenario("2x2", 3), opts)), absorb=False)
     plain.run()
     assert plain.complete and plain.knowledge() != ok.knowledge()
+
+
+def test_the_audit_stops_a_run_whose_monitor_reads_an_overwritten_entry(monkeypatch):
+    """The monitor's half of the lemma: a Ledger that keeps the blocked cells of the entry a
+    delivery overwrites (``| old.blocked``) gives merged parts other verdicts and rows; the
+    audit catches it on T-junction-n3 beta reach, where the memo alone would say proved."""
+    from fleet.safety.ledger import Known, Ledger
+
+    def absorb_keeping(self, i, k, got):
+        for p in got:
+            old = self.mem[i].get(p.sender)
+            if old is not None and p.sender != i and p.tick <= k - 1 and p.tick > old.tick:
+                self.mem[i][p.sender] = Known(p.tick, tuple(p.cell), tuple(p.next_cell),
+                                              frozenset(tuple(c) for c in p.blocked) | old.blocked, True)
+    monkeypatch.setattr(Ledger, "_absorb", absorb_keeping)
+    with pytest.raises(RuntimeError, match="reads a memory entry that a delivery overwrites"):
+        _audit_all("t-junction", "beta")
 
 
 def test_under_strict_nothing_is_memoised_on_the_knowledge_after_the_deliveries():
