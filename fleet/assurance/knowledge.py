@@ -105,8 +105,8 @@ class KnowledgeSets:
         self._split_memo: dict[int, tuple[int, int]] = {}
         self._join_memo: dict[tuple[int, int], int] = {}
         self._outs_memo: dict[int, list[tuple[Key, Know]]] = {}
-        # the absorbed inputs (see _absorbed): (knowledge, delivery) -> knowledge after the
-        # deliveries, and per (robot, core, that knowledge) its outcomes
+        # the memo after the deliveries (see _absorbed, _resolve): (knowledge, delivery) -> the
+        # knowledge after the deliveries, and per (robot, core) that knowledge -> its part
         self.absorb = absorb and quot.m.reach
         self._absorb_memo: dict[int, int | None] = {}   # (know << 32) | delivery -> after
         self._afters = _Table()   # knowledge after the deliveries: (memory, monitor row)
@@ -148,13 +148,18 @@ class KnowledgeSets:
         the monitor's verdict code on it) and the successor knowledge.  The plain memo, on the
         knowledge before the deliveries; under ``reach`` :meth:`_resolve` memoises on the
         knowledge after them wherever :meth:`_absorbed` applies."""
-        q = self.q
-        mid, row = self.knows.items[know]
-        pk = (n, self.join(x[0], mid), x[1], got, row)
-        p = q._pmemo.get(pk)
+        pmemo = self.q._pmemo
+        pk = self._part_args(n, x, know, got)
+        p = pmemo.get(pk)
         if p is None:
-            p = q._pmemo[pk] = self._compute(n, x, know, got)
+            p = pmemo[pk] = self._compute(n, x, know, got)
         return self._outs_of(p)
+
+    def _part_args(self, n: int, x: Core, know: Know, got: int) -> tuple[int, int, int, int, int]:
+        """The arguments of ``Quotient._part`` (and the key of its plain memo) for robot index n
+        at core x with knowledge ``know`` and delivery ``got``."""
+        mid, row = self.knows.items[know]
+        return n, self.join(x[0], mid), x[1], got, row
 
     def _merged(self, n: int, x: Core, know: Know, got: int, p: int) -> None:
         """A (knowledge, delivery) seen for the first time whose knowledge after the deliveries
@@ -169,8 +174,7 @@ class KnowledgeSets:
         """Recompute a merged part from the knowledge before the deliveries, the real step() and
         the monitor (the whole part: outcomes, verdicts, row); stop if it differs."""
         self.audited += 1
-        mid, row = self.knows.items[know]
-        plain = self.q._part(n, self.join(x[0], mid), x[1], got, row)
+        plain = self.q._part(*self._part_args(n, x, know, got))
         if plain != p:
             raise RuntimeError(
                 f"--knowledge-sets: robot MR{self.m.roster[n]}'s step() or the monitor reads a memory entry that "
@@ -181,8 +185,7 @@ class KnowledgeSets:
         """The part of robot index n from core x, knowledge ``know`` and delivery ``got``: the
         real step() over every random branch and the monitor's verdicts (Quotient._part)."""
         self.parts_computed += 1
-        mid, row = self.knows.items[know]
-        return self.q._part(n, self.join(x[0], mid), x[1], got, row)
+        return self.q._part(*self._part_args(n, x, know, got))
 
     def _absorbed(self, know: Know, got: int) -> int | None:
         """The knowledge after delivery ``got``: (memory, monitor row), interned apart from the
