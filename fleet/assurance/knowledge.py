@@ -68,13 +68,12 @@ from fleet.wire.errors import UserError
 
 NONE = -1      # no packet: nothing sent at the previous tick (or withheld after a failed move)
 PAIRS = ((0, 1), (0, 2), (1, 2))
-EMPTY: frozenset = frozenset()
 _MISS = object()
-SETS_MIN = 1 << 16  # the interned knowledge sets kept before the first collection
 AUDIT_FIRST = 256   # merged parts re-checked against the plain computation (KnowledgeSets._merged),
 AUDIT_EVERY = 256   # then one in this many
 Core = tuple[int, int, int]     # (controller state id without memory, sensed code, packet id or NONE)
 Know = int                      # id of (memory id, monitor row id) in KnowledgeSets.knows
+Bits = int                      # a set of knowledge of one robot and controller state (KnowledgeSets.bit)
 Key = tuple                     # one outcome as the pair tick reads it (see KnowledgeSets._outs)
 
 
@@ -84,6 +83,11 @@ class KnowledgeSets:
     ``cores[pair][(x_a, x_b)] = [K_a, K_b, depth]``; ``partners[(r, s)][x_r]`` the cores of s seen
     with ``x_r`` (the third packets come from there); a FIFO worklist of pair cores to expand
     again (their knowledge grew, or a new third packet may have appeared).
+
+    A knowledge set is a bit set (one int): the knowledge robot index n holds beside controller
+    state s is numbered per (n, s) in order of discovery (:meth:`bit`), so ``K_a`` is a set of
+    numbers of (a, x_a's state) and a union, difference or subset test is one integer operation.
+    Frozensets of global ids took 10-20x the memory (about 8 KB for 120 knowledge).
     """
 
     def __init__(self, quot: Quotient, max_states: int | None = None, absorb: bool = True) -> None:
@@ -102,9 +106,11 @@ class KnowledgeSets:
         self.states = _Table()       # controller states without memory
         self.memories = _Table()
         self.knows = _Table()        # knowledge: (memory id, monitor row id), named by one int
+        self._index: dict[tuple[int, int], dict[Know, int]] = {}   # (n, state) -> knowledge -> its bit
+        self._numbered: dict[tuple[int, int], list[Know]] = {}    # (n, state) -> the knowledge by bit
         self._split_memo: dict[int, tuple[int, int]] = {}
         self._join_memo: dict[tuple[int, int], int] = {}
-        self._outs_memo: dict[int, list[tuple[Key, Know]]] = {}
+        self._outs_memo: dict[tuple[int, int], list[tuple[Key, Bits]]] = {}
         # the memo after the deliveries (see _absorbed, _resolve): (knowledge, delivery) -> the
         # knowledge after the deliveries, and per (robot, core) that knowledge -> its part
         self.absorb = absorb and quot.m.reach
@@ -119,8 +125,6 @@ class KnowledgeSets:
         # per pair core: the knowledge of each side expanded, and per third packet the outcomes
         # of both sides found with the successor knowledge reaching each (see expand)
         self._done: dict[tuple, list] = {}
-        self._sets: dict[frozenset, frozenset] = {EMPTY: EMPTY}   # see _intern
-        self._sets_limit = SETS_MIN
         self.expansions = self.transitions = self.count = 0
         self.complete = True
         self.violation: AbstractViolation | None = None
@@ -142,7 +146,34 @@ class KnowledgeSets:
             hit = self._join_memo[k] = self.m._rs.add(replace(self.states.items[sid], memory=self.memories.items[mid]))
         return hit
 
-    def _outs(self, n: int, x: Core, know: Know, got: int) -> list[tuple[Key, Know]]:
+    # ----- knowledge sets as bits -----
+    def bit(self, n: int, sid: int, know: Know) -> Bits:
+        """The one-element knowledge set {know} of robot index n beside controller state ``sid``."""
+        index = self._index.get((n, sid))
+        if index is None:
+            index = self._index[(n, sid)] = {}
+            self._numbered[(n, sid)] = []
+        b = index.get(know)
+        if b is None:
+            b = index[know] = len(index)
+            self._numbered[(n, sid)].append(know)
+        return 1 << b
+
+    def members(self, n: int, sid: int, bits: Bits) -> tuple[Know, ...]:
+        """The knowledge in set ``bits`` of robot index n beside controller state ``sid``."""
+        numbered, out = self._numbered.get((n, sid), ()), []
+        while bits:
+            low = bits & -bits
+            out.append(numbered[low.bit_length() - 1])
+            bits ^= low
+        return tuple(out)
+
+    def held(self) -> dict[tuple[int, int], dict[tuple[Core, Core], tuple[frozenset, frozenset, int]]]:
+        """``cores`` with the knowledge sets as frozensets of knowledge ids (for reading)."""
+        return {(a, b): {(xa, xb): (frozenset(self.members(a, xa[0], ka)), frozenset(self.members(b, xb[0], kb)), d)
+                         for (xa, xb), (ka, kb, d) in c.items()} for (a, b), c in self.cores.items()}
+
+    def _outs(self, n: int, x: Core, know: Know, got: int) -> list[tuple[Key, Bits]]:
         """Robot index n's outcomes from core x with knowledge ``know`` and delivery ``got``: per
         outcome (successor state id, sensed code if it moves, packet, moved, sends, cell entered,
         the monitor's verdict code on it) and the successor knowledge.  The plain memo, on the
@@ -153,7 +184,7 @@ class KnowledgeSets:
         p = pmemo.get(pk)
         if p is None:
             p = pmemo[pk] = self._compute(n, x, know, got)
-        return self._outs_of(p)
+        return self._outs_of(n, p)
 
     def _part_args(self, n: int, x: Core, know: Know, got: int) -> tuple[int, int, int, int, int]:
         """The arguments of ``Quotient._part`` (and the key of its plain memo) for robot index n
@@ -185,7 +216,10 @@ class KnowledgeSets:
         """The part of robot index n from core x, knowledge ``know`` and delivery ``got``: the
         real step() over every random branch and the monitor's verdicts (Quotient._part)."""
         self.parts_computed += 1
-        return self.q._part(*self._part_args(n, x, know, got))
+        p = self.q._part(*self._part_args(n, x, know, got))
+        self.m._omemo.clear()   # the model's caches of one step(): never hit again here, the parts are
+        self.m._rconc.clear()   # memoised above them (measured: 0 hits, 40 % of the memory at 2,000 pair cores)
+        return p
 
     def _absorbed(self, know: Know, got: int) -> int | None:
         """The knowledge after delivery ``got``: (memory, monitor row), interned apart from the
@@ -220,10 +254,11 @@ class KnowledgeSets:
             row[p.sender] = (0, p.cell, p.next_cell, tuple(sorted(p.blocked)), True)
         return self._afters.add((tuple(sorted(mem.items())), tuple(sorted(row.items()))))
 
-    def _outs_of(self, p: int) -> list[tuple[Key, Know]]:
-        """Part ``p``'s outcomes as the pair tick reads them, with the successor knowledge."""
+    def _outs_of(self, n: int, p: int) -> list[tuple[Key, Bits]]:
+        """Part ``p``'s outcomes (of robot index n) as the pair tick reads them, with the successor
+        knowledge as a one-element set."""
         q = self.q
-        hit = self._outs_memo.get(p)
+        hit = self._outs_memo.get((n, p))
         if hit is None:
             part = q._parts.items[p]
             why = dict(part.why)
@@ -231,8 +266,9 @@ class KnowledgeSets:
             for o in part.outs:
                 sid, mid = self.split(o.rid)
                 verdict = why.get(o.cell, 0) if o.moved else 0
-                hit.append(((sid, o.scode, o.pid, o.moved, o.sends, o.cell, verdict), self.knows.add((mid, part.row))))
-            self._outs_memo[p] = hit
+                nk = self.knows.add((mid, part.row))
+                hit.append(((sid, o.scode, o.pid, o.moved, o.sends, o.cell, verdict), self.bit(n, sid, nk)))
+            self._outs_memo[(n, p)] = hit
         return hit
 
     # ----- the sets -----
@@ -242,8 +278,7 @@ class KnowledgeSets:
             self._queued.add(t)
             self.work.append(t)
 
-    def add(self, pair: tuple[int, int], xa: Core, xb: Core, ka: set[Know] | frozenset, kb: set[Know] | frozenset,
-            depth: int) -> None:
+    def add(self, pair: tuple[int, int], xa: Core, xb: Core, ka: Bits, kb: Bits, depth: int) -> None:
         """Add knowledge to pair core (xa, xb) of ``pair`` (creating it); queue what changed."""
         key = (xa, xb)
         ent = self.cores[pair].get(key)
@@ -251,41 +286,13 @@ class KnowledgeSets:
             if self.max_states is not None and self.count >= self.max_states:
                 self.complete = False
                 return
-            ent = self.cores[pair][key] = [EMPTY, EMPTY, depth]
+            ent = self.cores[pair][key] = [0, 0, depth]
             self.count += 1
             self._link(pair, xa, xb)
-        grew = False
-        for side, more in ((0, ka), (1, kb)):
-            if not more <= ent[side]:
-                ent[side] = self._intern(ent[side] | more)
-                grew = True
-        if grew:
+        if ka & ~ent[0] or kb & ~ent[1]:
+            ent[0] |= ka
+            ent[1] |= kb
             self._queue(pair, key)
-
-    def _intern(self, s: set | frozenset) -> frozenset:
-        """One shared frozenset per distinct knowledge set: the sets of the pair cores and of
-        ``_done`` repeat (5-6x on 3x3-centre-n3 beta reach), and they are most of the memory.
-        Sets no longer held anywhere are dropped from the table when it doubles."""
-        f = frozenset(s)
-        hit = self._sets.get(f)
-        if hit is None:
-            hit = self._sets[f] = f
-            if len(self._sets) > self._sets_limit:
-                self._collect()
-        return hit
-
-    def _collect(self) -> None:
-        live: dict[frozenset, frozenset] = {EMPTY: EMPTY}
-        for c in self.cores.values():
-            for e in c.values():
-                live[e[0]] = e[0]
-                live[e[1]] = e[1]
-        for d in self._done.values():
-            for ra, rb in d[2].values():
-                for v in (*ra.values(), *rb.values()):
-                    live[v] = v
-        self._sets = live
-        self._sets_limit = max(2 * len(live), SETS_MIN)
 
     def _link(self, pair: tuple[int, int], xa: Core, xb: Core) -> None:
         """Record a new pair core: xb is now a possible third robot for the pair cores of {a, c}
@@ -329,9 +336,9 @@ class KnowledgeSets:
         ka, kb, depth = self.cores[pair][key]
         done = self._done.get((pair, key))
         if done is None:
-            done = self._done[(pair, key)] = [EMPTY, EMPTY, {}]
-        new_a, new_b = tuple(ka - done[0]), tuple(kb - done[1])
-        old_a, old_b = tuple(done[0]), tuple(done[1])
+            done = self._done[(pair, key)] = [0, 0, {}]
+        new_a, new_b = self.members(a, xa[0], ka & ~done[0]), self.members(b, xb[0], kb & ~done[1])
+        all_a = all_b = None
         done[0], done[1] = ka, kb
         ia, ib = roster[a], roster[b]
         before = {ia: sdec[xa[1]][0], ib: sdec[xb[1]][0]}
@@ -341,8 +348,10 @@ class KnowledgeSets:
             dels = self.q._deliveries(sent)
             seen = done[2].get(q)
             if seen is None:  # a new third packet: everything held so far, resolved afresh
-                ra = {o: self._intern(v) for o, v in self._resolve(a, xa, old_a + new_a, dels[a]).items()}
-                rb = {o: self._intern(v) for o, v in self._resolve(b, xb, old_b + new_b, dels[b]).items()}
+                if all_a is None:
+                    all_a, all_b = self.members(a, xa[0], ka), self.members(b, xb[0], kb)
+                ra = self._resolve(a, xa, all_a, dels[a])
+                rb = self._resolve(b, xb, all_b, dels[b])
                 da, db = ra, rb
                 done[2][q] = (ra, rb)
                 fresh_a, fresh_b = set(ra), set(rb)
@@ -352,8 +361,8 @@ class KnowledgeSets:
                 db = self._grow(rb, self._resolve(b, xb, new_b, dels[b]))
                 fresh_a, fresh_b = da.pop(None, set()), db.pop(None, set())
             for oa, ob in self._pairs(ra, rb, da, db):
-                ga = ra[oa] if oa in fresh_a or ob in fresh_b else da.get(oa, EMPTY)
-                gb = rb[ob] if oa in fresh_a or ob in fresh_b else db.get(ob, EMPTY)
+                ga = ra[oa] if oa in fresh_a or ob in fresh_b else da.get(oa, 0)
+                gb = rb[ob] if oa in fresh_a or ob in fresh_b else db.get(ob, 0)
                 movers = [i for i, o in enumerate((oa, ob)) if o[3]]
                 for bits in product((False, True), repeat=len(movers)):
                     stayed = {movers[x] for x in range(len(movers)) if bits[x]}
@@ -366,20 +375,20 @@ class KnowledgeSets:
                     self.add(pair, na, nb, ga, gb, depth + 1)
         return []
 
-    def _grow(self, held: dict[Key, frozenset[Know]], more: dict[Key, set[Know]]) -> dict:
+    @staticmethod
+    def _grow(held: dict[Key, Bits], more: dict[Key, Bits]) -> dict:
         """Merge ``more`` into ``held``; return what was gained per outcome, and under ``None``
         the outcomes that are new."""
         gained: dict = {None: set()}
         for o, ks in more.items():
             h = held.get(o)
             if h is None:
-                held[o] = self._intern(ks)
-                gained[o] = set(ks)
+                held[o] = gained[o] = ks
                 gained[None].add(o)
                 continue
-            g = ks - h
+            g = ks & ~h
             if g:
-                held[o] = self._intern(h | g)
+                held[o] = h | g
                 gained[o] = g
         return gained
 
@@ -394,15 +403,16 @@ class KnowledgeSets:
                 if oa not in da:
                     yield oa, ob
 
-    def _resolve(self, n: int, x: Core, knows: tuple[Know, ...], gots: tuple[int, ...]) -> dict[Key, set[Know]]:
-        """Robot index n's outcomes over its knowledge and deliveries, each with the successor
-        knowledge that reaches it."""
-        out: dict[Key, set[Know]] = {}
+    def _resolve(self, n: int, x: Core, knows: tuple[Know, ...], gots: tuple[int, ...]) -> dict[Key, Bits]:
+        """Robot index n's outcomes over its knowledge and deliveries, each with the set of
+        successor knowledge that reaches it."""
+        out: dict[Key, Bits] = {}
+        get = out.get
         if not self.absorb:
             for g in gots:
                 for know in knows:
                     for key, nk in self._outs(n, x, know, g):
-                        out.setdefault(key, set()).add(nk)
+                        out[key] = get(key, 0) | nk
             return out
         # the hot loop of the fixpoint: (knowledge, delivery) -> the knowledge after it (_absorbed)
         # -> the part; knowledge that one delivery leaves alike has one set of outcomes
@@ -428,9 +438,9 @@ class KnowledgeSets:
                         p = parts[after] = self._compute(n, x, know, g)
                     elif fresh:
                         self._merged(n, x, know, g, p)
-                    outs = self._outs_of(p)
+                    outs = self._outs_of(n, p)
                 for key, nk in outs:
-                    out.setdefault(key, set()).add(nk)
+                    out[key] = get(key, 0) | nk
         return out
 
     def _violations(self, before, announced, ids, new, outs) -> list[Violation]:
@@ -454,9 +464,9 @@ class KnowledgeSets:
         for n, i in enumerate(m.roster):
             sid, mid = self.split((ck >> m._sh_r[i]) & M32)
             xs.append((sid, (ck >> m._sh_s[i]) & m._smask, NONE))
-            ks.append(self.knows.add((mid, q._rows.add(lm[n]) if lm else 0)))
+            ks.append(self.bit(n, sid, self.knows.add((mid, q._rows.add(lm[n]) if lm else 0))))
         for a, b in PAIRS:
-            self.add((a, b), xs[a], xs[b], {ks[a]}, {ks[b]}, 0)
+            self.add((a, b), xs[a], xs[b], ks[a], ks[b], 0)
         last = 0.0
         while self.work:
             t = self.work.popleft()
@@ -475,7 +485,7 @@ class KnowledgeSets:
 
     def knowledge(self) -> int:
         """The knowledge held in all pair cores (both sides)."""
-        return sum(len(e[0]) + len(e[1]) for c in self.cores.values() for e in c.values())
+        return sum(e[0].bit_count() + e[1].bit_count() for c in self.cores.values() for e in c.values())
 
 
 def validate_knowledge(opts: CheckOptions) -> None:

@@ -70,7 +70,7 @@ def test_the_knowledge_sets_are_exactly_the_projections_of_the_reachable_states(
     assert ks.complete and ks.violation is None
     m, q = ks.m, ks.q
     index: dict[tuple, list] = {}
-    for (a, b), cores in ks.cores.items():
+    for (a, b), cores in ks.held().items():
         for (xa, xb), (ka, kb, _depth) in cores.items():
             index.setdefault((a, b, xa[:2], xb[:2]), []).append((xa[2], xb[2], {ks.knows.items[k] for k in ka},
                                                                  {ks.knows.items[k] for k in kb}))
@@ -140,7 +140,7 @@ def _named(ks: KnowledgeSets) -> dict:
     return {p: {(ks.states.items[xa[0]], xa[1:], ks.states.items[xb[0]], xb[1:]):
                 (frozenset((ks.memories.items[m], rows[r]) for m, r in map(ks.knows.items.__getitem__, ka)),
                  frozenset((ks.memories.items[m], rows[r]) for m, r in map(ks.knows.items.__getitem__, kb)))
-                for (xa, xb), (ka, kb, _d) in c.items()} for p, c in ks.cores.items()}
+                for (xa, xb), (ka, kb, _d) in c.items()} for p, c in ks.held().items()}
 
 
 @pytest.mark.parametrize("name,shield,knowledge", [("2x2", "beta", 280), ("3x3-centre", "alpha", 3238),
@@ -176,13 +176,13 @@ def _audit_all(name: str, shield: str, mutant: str | None = None, max_states: in
 
 
 @pytest.mark.parametrize("name,shield,mutant,max_states,merges", [
-    ("2x2", "beta", None, None, 146), ("t-junction", "beta", None, None, 11557),
-    ("3x3-centre", "alpha", None, None, 2967), ("3x3-centre", "beta", None, 600, 13101),
-    ("2x3", "beta", None, 600, 7920), ("t-junction", "beta", "no-widening", None, 55),
-    ("2x2", "beta", "ignore-next", None, 146)])
+    ("2x2", "beta", None, None, 154), ("t-junction", "beta", None, None, 11574),
+    ("3x3-centre", "alpha", None, None, 2978), ("3x3-centre", "beta", None, 600, 13090),
+    ("2x3", "beta", None, 600, 7914), ("t-junction", "beta", "no-widening", None, 55),
+    ("2x2", "beta", "ignore-next", None, 154)])
 def test_every_merge_of_the_memo_is_the_plain_computation(name, shield, mutant, max_states, merges):
     """The lemma of KnowledgeSets._absorbed where it is used: every (knowledge, delivery) whose part
-    the memo takes from another knowledge, recomputed from its own knowledge with the real (or
+    the memo takes from another knowledge when it is first met, recomputed from its own knowledge with the real (or
     mutant) step() and the monitor, gives the same part (outcomes, verdicts, monitor row).  The
     instances include 3x3-centre-n3 and 2x3-n3 beta reach (the first 600 pair cores: trajectories,
     yields, blocked sets)."""
