@@ -12,6 +12,7 @@ file).  ``fleet run`` writes one per component; ``fleet certs`` writes one per c
 from __future__ import annotations
 
 import json
+import random
 import socket
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,9 +26,41 @@ PUT_LOCKSTEP = {"congestion_control": zenoh.CongestionControl.BLOCK,
                 "reliability": zenoh.Reliability.RELIABLE}
 
 
+_PORT_FLOOR = 20000             # free_port picks from [_PORT_FLOOR, the ephemeral range's start)
+_EPHEMERAL_RANGE = Path("/proc/sys/net/ipv4/ip_local_port_range")
+_handed: set[int] = set()       # the ports this process has handed out (never twice)
+_port_rng = random.SystemRandom()
+
+
+def _ephemeral_start() -> int:
+    """The first port of the kernel's ephemeral range (Linux; 49152, the IANA start, elsewhere)."""
+    try:
+        return int(_EPHEMERAL_RANGE.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 49152
+
+
 def free_port(host: str = "127.0.0.1") -> int:
-    """An unused TCP port on ``host`` (for tests and the supervisor's default router)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+    """An unused TCP port on ``host`` (for tests and the supervisor's default router), never 7447.
+
+    Picked at random *below* the ephemeral range and never twice in one process: a port from
+    ``bind(0)`` is released before the router binds it, and the kernel gives the same range to
+    every outgoing connection's source port, so with fleets running side by side a client's
+    connect could take it in between (the router then fails to listen)."""
+    top = _ephemeral_start()
+    if top - _PORT_FLOOR >= 1000:
+        for _ in range(200):
+            port = _port_rng.randrange(_PORT_FLOOR, top)
+            if port == 7447 or port in _handed:
+                continue
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                try:
+                    s.bind((host, port))
+                except OSError:
+                    continue
+            _handed.add(port)
+            return port
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:   # no room below the range
         s.bind((host, 0))
         return s.getsockname()[1]
 
