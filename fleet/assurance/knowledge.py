@@ -343,6 +343,10 @@ class KnowledgeSets:
         ia, ib = roster[a], roster[b]
         before = {ia: sdec[xa[1]][0], ib: sdec[xb[1]][0]}
         announced = {ia: self.states.items[xa[0]].announced, ib: self.states.items[xb[0]].announced}
+        # per delivery, what one side's knowledge yields: the deliveries that leave out the third
+        # packet are the same for every third packet, so each is resolved once per expansion
+        by_all: tuple[dict, dict] = ({}, {})
+        by_new: tuple[dict, dict] = ({}, {})
         for q in self.third_packets(pair, key):
             sent = tuple((roster[n], pid) for n, pid in sorted(((a, xa[2]), (b, xb[2]), (k, q))) if pid != NONE)
             dels = self.q._deliveries(sent)
@@ -350,15 +354,15 @@ class KnowledgeSets:
             if seen is None:  # a new third packet: everything held so far, resolved afresh
                 if all_a is None:
                     all_a, all_b = self.members(a, xa[0], ka), self.members(b, xb[0], kb)
-                ra = self._resolve(a, xa, all_a, dels[a])
-                rb = self._resolve(b, xb, all_b, dels[b])
+                ra = self._resolve(a, xa, all_a, dels[a], by_all[0])
+                rb = self._resolve(b, xb, all_b, dels[b], by_all[1])
                 da, db = ra, rb
                 done[2][q] = (ra, rb)
                 fresh_a, fresh_b = set(ra), set(rb)
             else:
                 ra, rb = seen
-                da = self._grow(ra, self._resolve(a, xa, new_a, dels[a]))
-                db = self._grow(rb, self._resolve(b, xb, new_b, dels[b]))
+                da = self._grow(ra, self._resolve(a, xa, new_a, dels[a], by_new[0]))
+                db = self._grow(rb, self._resolve(b, xb, new_b, dels[b], by_new[1]))
                 fresh_a, fresh_b = da.pop(None, set()), db.pop(None, set())
             for oa, ob in self._pairs(ra, rb, da, db):
                 ga = ra[oa] if oa in fresh_a or ob in fresh_b else da.get(oa, 0)
@@ -403,44 +407,59 @@ class KnowledgeSets:
                 if oa not in da:
                     yield oa, ob
 
-    def _resolve(self, n: int, x: Core, knows: tuple[Know, ...], gots: tuple[int, ...]) -> dict[Key, Bits]:
+    def _resolve(self, n: int, x: Core, knows: tuple[Know, ...], gots: tuple[int, ...],
+                 by_got: dict[int, dict[Key, Bits]]) -> dict[Key, Bits]:
         """Robot index n's outcomes over its knowledge and deliveries, each with the set of
-        successor knowledge that reaches it."""
+        successor knowledge that reaches it (a new dict).  ``by_got`` caches the outcomes per
+        delivery of this same core and knowledge (:meth:`expand` keeps one per expansion)."""
+        out: dict[Key, Bits] = {}
+        get = out.get
+        for g in gots:
+            one = by_got.get(g)
+            if one is None:
+                one = by_got[g] = self._resolve_one(n, x, knows, g)
+            if not out:
+                out.update(one)
+                continue
+            for key, nk in one.items():
+                out[key] = get(key, 0) | nk
+        return out
+
+    def _resolve_one(self, n: int, x: Core, knows: tuple[Know, ...], g: int) -> dict[Key, Bits]:
+        """Robot index n's outcomes from core x over its knowledge ``knows`` with delivery g."""
         out: dict[Key, Bits] = {}
         get = out.get
         if not self.absorb:
-            for g in gots:
-                for know in knows:
-                    for key, nk in self._outs(n, x, know, g):
-                        out[key] = get(key, 0) | nk
+            for know in knows:
+                for key, nk in self._outs(n, x, know, g):
+                    out[key] = get(key, 0) | nk
             return out
         # the hot loop of the fixpoint: (knowledge, delivery) -> the knowledge after it (_absorbed)
         # -> the part; knowledge that one delivery leaves alike has one set of outcomes
         memo, parts = self._absorb_memo, self._after_part.setdefault((n, x[0], x[1]), {})
-        for g in gots:
-            afters = set()
-            for know in knows:
-                k = (know << 32) | g
-                after = memo.get(k, _MISS)
-                fresh = after is _MISS  # a new (knowledge, delivery): its after determines the delivery
+        afters = set()
+        for know in knows:
+            k = (know << 32) | g
+            after = memo.get(k, _MISS)
+            fresh = after is _MISS  # a new (knowledge, delivery): its after determines the delivery
+            if fresh:
+                after = memo[k] = self._absorbed(know, g)
+            if after is None:
+                outs = self._outs(n, x, know, g)
+            elif after in afters:
                 if fresh:
-                    after = memo[k] = self._absorbed(know, g)
-                if after is None:
-                    outs = self._outs(n, x, know, g)
-                elif after in afters:
-                    if fresh:
-                        self._merged(n, x, know, g, parts[after])
-                    continue
-                else:
-                    afters.add(after)
-                    p = parts.get(after)
-                    if p is None:
-                        p = parts[after] = self._compute(n, x, know, g)
-                    elif fresh:
-                        self._merged(n, x, know, g, p)
-                    outs = self._outs_of(n, p)
-                for key, nk in outs:
-                    out[key] = get(key, 0) | nk
+                    self._merged(n, x, know, g, parts[after])
+                continue
+            else:
+                afters.add(after)
+                p = parts.get(after)
+                if p is None:
+                    p = parts[after] = self._compute(n, x, know, g)
+                elif fresh:
+                    self._merged(n, x, know, g, p)
+                outs = self._outs_of(n, p)
+            for key, nk in outs:
+                out[key] = get(key, 0) | nk
         return out
 
     def _violations(self, before, announced, ids, new, outs) -> list[Violation]:
