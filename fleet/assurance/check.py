@@ -55,6 +55,9 @@ from robot_agent.step import ALPHA, BETA, RobotState, StepResult, step
 if TYPE_CHECKING:  # pragma: no cover
     from fleet.assurance.quotient import Quotient
 
+# A search's progress callback: (states, frontier, depth), every half second; a true result asks
+# the search to stop (it ends incomplete and ``interrupted``: ``fleet check`` on SIGINT/SIGTERM).
+Progress = Callable[[int, int, int], "bool | None"]
 BASE = 1_000_000          # the tick of the frame every canonical state is expanded in
 LOW, HIGH = 0.0, 0.999999  # the scripted draws: below / above every threshold in (0, 1)
 TIMEOUT = -1.0             # merge_timers: a script's first entry when the merged yield timer expires
@@ -940,6 +943,7 @@ class CheckResult:
     step_calls: int = 0
     memo_hits: int = 0
     complete: bool = True            # False: --max-states or --max-depth cut the search
+    interrupted: bool = False        # the progress callback asked to stop (fleet check: a signal)
     violation: Violation | None = None
     violation_trace: list[Choice] = field(default_factory=list)
     goal_states: int = 0
@@ -978,7 +982,8 @@ class CheckResult:
                 "stuck_situations": [x.summary(self.model.roster if self.model else ()) for x in self.stuck_situations]
                 if self.liveness else None,
                 "method": self.method, "pair_classes": self.pair_classes,
-                "abstract_violation": self.abstract_violation, "merged_timers": self.merged_timers}
+                "abstract_violation": self.abstract_violation, "merged_timers": self.merged_timers,
+                "interrupted": self.interrupted}
 
 
 @dataclass(frozen=True)
@@ -1034,7 +1039,7 @@ def _trace(model: Model, keys_: list[int], parent, sid: int, quotient=None, viol
     return out
 
 
-def check(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None
+def check(sc: Scenario, opts: CheckOptions, progress: Progress | None = None
           ) -> CheckResult:
     """Breadth-first exhaustive search of ``sc`` under ``opts`` (shortest traces).
 
@@ -1064,12 +1069,13 @@ def recheck_exactly(over: CheckResult, exact_search: Callable[[], CheckResult], 
     if exact.violation is not None or exact.complete:
         return exact
     over.abstract_violation, over.violation, over.complete = found, None, False
+    over.interrupted = over.interrupted or exact.interrupted
     over.seconds += exact.seconds
     over.peak_mib = max(over.peak_mib, exact.peak_mib)
     return over
 
 
-def _search(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None
+def _search(sc: Scenario, opts: CheckOptions, progress: Progress | None = None
             ) -> CheckResult:
     """:func:`check`'s breadth-first search, in the model ``opts`` names."""
     model = Model(sc, opts)
@@ -1141,7 +1147,9 @@ def _search(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int]
                 break
             if progress is not None and time.perf_counter() - last > 0.5:
                 last = time.perf_counter()
-                progress(len(keys_), len(keys_) - sid, d)
+                if progress(len(keys_), len(keys_) - sid, d):
+                    res.complete, res.interrupted = False, True
+                    break
     res.seconds = time.perf_counter() - t0
     res.transitions, res.edges = transitions, edges
     res.states, res.depth = len(keys_), max(depth)

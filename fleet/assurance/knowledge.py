@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from collections.abc import Callable
 from dataclasses import replace
 from itertools import product
 
@@ -52,6 +51,7 @@ from fleet.assurance.check import (
     M32,
     CheckOptions,
     CheckResult,
+    Progress,
     _Table,
     peak_rss_mib,
 )
@@ -71,6 +71,7 @@ PAIRS = ((0, 1), (0, 2), (1, 2))
 _MISS = object()
 AUDIT_FIRST = 256   # merged parts re-checked against the plain computation (KnowledgeSets._merged),
 AUDIT_EVERY = 256   # then one in this many
+RESOLVED_MAX = 1 << 20  # the outcome sets KnowledgeSets._resolve keeps before it starts afresh
 Core = tuple[int, int, int]     # (controller state id without memory, sensed code, packet id or NONE)
 Know = int                      # id of (memory id, monitor row id) in KnowledgeSets.knows
 Bits = int                      # a set of knowledge of one robot and controller state (KnowledgeSets.bit)
@@ -111,6 +112,7 @@ class KnowledgeSets:
         self._split_memo: dict[int, tuple[int, int]] = {}
         self._join_memo: dict[tuple[int, int], int] = {}
         self._outs_memo: dict[tuple[int, int], list[tuple[Key, Bits]]] = {}
+        self._resolved: dict[tuple, dict[Key, Bits]] = {}   # see _resolve
         # the memo after the deliveries (see _absorbed, _resolve): (knowledge, delivery) -> the
         # knowledge after the deliveries, and per (robot, core) that knowledge -> its part
         self.absorb = absorb and quot.m.reach
@@ -127,6 +129,7 @@ class KnowledgeSets:
         self._done: dict[tuple, list] = {}
         self.expansions = self.transitions = self.count = 0
         self.complete = True
+        self.interrupted = False     # the progress callback asked to stop
         self.violation: AbstractViolation | None = None
 
     # ----- robot states: core and knowledge -----
@@ -337,32 +340,25 @@ class KnowledgeSets:
         done = self._done.get((pair, key))
         if done is None:
             done = self._done[(pair, key)] = [0, 0, {}]
-        new_a, new_b = self.members(a, xa[0], ka & ~done[0]), self.members(b, xb[0], kb & ~done[1])
-        all_a = all_b = None
+        new_a, new_b = ka & ~done[0], kb & ~done[1]
         done[0], done[1] = ka, kb
         ia, ib = roster[a], roster[b]
         before = {ia: sdec[xa[1]][0], ib: sdec[xb[1]][0]}
         announced = {ia: self.states.items[xa[0]].announced, ib: self.states.items[xb[0]].announced}
-        # per delivery, what one side's knowledge yields: the deliveries that leave out the third
-        # packet are the same for every third packet, so each is resolved once per expansion
-        by_all: tuple[dict, dict] = ({}, {})
-        by_new: tuple[dict, dict] = ({}, {})
         for q in self.third_packets(pair, key):
             sent = tuple((roster[n], pid) for n, pid in sorted(((a, xa[2]), (b, xb[2]), (k, q))) if pid != NONE)
             dels = self.q._deliveries(sent)
             seen = done[2].get(q)
             if seen is None:  # a new third packet: everything held so far, resolved afresh
-                if all_a is None:
-                    all_a, all_b = self.members(a, xa[0], ka), self.members(b, xb[0], kb)
-                ra = self._resolve(a, xa, all_a, dels[a], by_all[0])
-                rb = self._resolve(b, xb, all_b, dels[b], by_all[1])
+                ra = self._resolve(a, xa, ka, dels[a])
+                rb = self._resolve(b, xb, kb, dels[b])
                 da, db = ra, rb
                 done[2][q] = (ra, rb)
                 fresh_a, fresh_b = set(ra), set(rb)
             else:
                 ra, rb = seen
-                da = self._grow(ra, self._resolve(a, xa, new_a, dels[a], by_new[0]))
-                db = self._grow(rb, self._resolve(b, xb, new_b, dels[b], by_new[1]))
+                da = self._grow(ra, self._resolve(a, xa, new_a, dels[a]))
+                db = self._grow(rb, self._resolve(b, xb, new_b, dels[b]))
                 fresh_a, fresh_b = da.pop(None, set()), db.pop(None, set())
             for oa, ob in self._pairs(ra, rb, da, db):
                 ga = ra[oa] if oa in fresh_a or ob in fresh_b else da.get(oa, 0)
@@ -407,17 +403,25 @@ class KnowledgeSets:
                 if oa not in da:
                     yield oa, ob
 
-    def _resolve(self, n: int, x: Core, knows: tuple[Know, ...], gots: tuple[int, ...],
-                 by_got: dict[int, dict[Key, Bits]]) -> dict[Key, Bits]:
-        """Robot index n's outcomes over its knowledge and deliveries, each with the set of
-        successor knowledge that reaches it (a new dict).  ``by_got`` caches the outcomes per
-        delivery of this same core and knowledge (:meth:`expand` keeps one per expansion)."""
+    def _resolve(self, n: int, x: Core, ks: Bits, gots: tuple[int, ...]) -> dict[Key, Bits]:
+        """Robot index n's outcomes over its knowledge set ``ks`` and deliveries, each with the
+        set of successor knowledge that reaches it (a new dict).
+
+        Memoised per (robot, controller state, sensed code, knowledge set, delivery): the outcomes
+        do not read the packet x sent, and the same set meets the same delivery again in other
+        pair cores and third packets (55 % of the calls on 3x3-centre-n3 beta reach at 3,000 pair
+        cores).  A hit has met every (knowledge, delivery) before, so no merge goes unaudited.
+        The memo is dropped whole when it holds ``RESOLVED_MAX`` sets (it is only a cache)."""
         out: dict[Key, Bits] = {}
         get = out.get
+        memo = self._resolved
         for g in gots:
-            one = by_got.get(g)
+            mk = (n, x[0], x[1], g, ks)
+            one = memo.get(mk)
             if one is None:
-                one = by_got[g] = self._resolve_one(n, x, knows, g)
+                if len(memo) >= RESOLVED_MAX:
+                    memo.clear()
+                one = memo[mk] = self._resolve_one(n, x, self.members(n, x[0], ks), g)
             if not out:
                 out.update(one)
                 continue
@@ -471,7 +475,7 @@ class KnowledgeSets:
             hit = self._viol_memo[vk] = check_tick(BASE, before, after, announced, {}, {}, why)
         return hit
 
-    def run(self, progress: Callable[[int, int, int], None] | None = None) -> None:
+    def run(self, progress: Progress | None = None) -> None:
         """The fixpoint from the initial state (stops at the first violation).  Depths are
         discovery depths (upper bounds on the tick a pair core is first reached)."""
         m, q = self.m, self.q
@@ -500,7 +504,9 @@ class KnowledgeSets:
                 return
             if progress is not None and time.perf_counter() - last > 0.5:
                 last = time.perf_counter()
-                progress(self.count, len(self.work), self.cores[pair][key][2])
+                if progress(self.count, len(self.work), self.cores[pair][key][2]):
+                    self.complete, self.interrupted = False, True
+                    return
 
     def knowledge(self) -> int:
         """The knowledge held in all pair cores (both sides)."""
@@ -512,7 +518,7 @@ def validate_knowledge(opts: CheckOptions) -> None:
     validate_pairwise(opts, "--knowledge-sets")
 
 
-def check_knowledge(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None,
+def check_knowledge(sc: Scenario, opts: CheckOptions, progress: Progress | None = None,
                     absorb: bool = True) -> CheckResult:
     """The knowledge-set fixpoint of three robots on ``sc`` under ``opts``: ``complete`` and no
     ``abstract_violation`` is a proof that no reachable transition violates an invariant.
@@ -528,7 +534,7 @@ def check_knowledge(sc: Scenario, opts: CheckOptions, progress: Callable[[int, i
     # search's resolutions); edges: the expansions
     res.states, res.transitions, res.edges = ks.count, ks.transitions, ks.expansions
     res.depth = max((e[2] for c in ks.cores.values() for e in c.values()), default=0)
-    res.complete = ks.complete
+    res.complete, res.interrupted = ks.complete, ks.interrupted
     res.abstract_violation = str(ks.violation) if ks.violation else None
     res.tables = {"knowledge": ks.knowledge(), "parts": len(quot._parts), "part_inputs": ks.parts_computed,
                   "merged_inputs": ks.merges, "audited": ks.audited,
@@ -537,7 +543,7 @@ def check_knowledge(sc: Scenario, opts: CheckOptions, progress: Callable[[int, i
     return res
 
 
-def prove(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None
+def prove(sc: Scenario, opts: CheckOptions, progress: Progress | None = None
           ) -> CheckResult:
     """``fleet check --knowledge-sets``: the proof, decided as ``--pairwise``'s
     (:func:`fleet.assurance.pairwise.decide`: a violating pair transition goes to the explicit search)."""

@@ -43,8 +43,8 @@ from contextlib import ExitStack
 from dataclasses import dataclass, replace
 from typing import Callable
 
-from fleet.assurance.check import (BASE, CheckOptions, CheckResult, Model, check, mutant_patches, peak_rss_mib,
-                                   recheck_exactly)
+from fleet.assurance.check import (BASE, CheckOptions, CheckResult, Model, Progress, check, mutant_patches,
+                                   peak_rss_mib, recheck_exactly)
 from fleet.assurance.quotient import M32, WHY, Part, Quotient
 from fleet.mission.scenario import Scenario
 from fleet.safety.monitor import Violation, check_tick
@@ -99,6 +99,7 @@ class Pairwise:
         self.work: deque[int] = deque()  # class << 2 | pair index
         self.expansions = self.transitions = 0
         self.complete = True
+        self.interrupted = False     # the progress callback asked to stop
         self.violation: AbstractViolation | None = None
         self._pk: dict[int, frozenset[int]] = {}   # part id -> packets it can send (ids)
         self._groups: dict[int, tuple] = {}        # part id -> its moves grouped by packet sent
@@ -307,7 +308,7 @@ class Pairwise:
                     return viols
         return []
 
-    def run(self, key0: int, progress: Callable[[int, int, int], None] | None = None) -> None:
+    def run(self, key0: int, progress: Progress | None = None) -> None:
         """The fixpoint from the initial class ``key0`` (stops at the first violation).
 
         Depths are discovery depths: a class first found through a third packet scheduled late
@@ -331,7 +332,9 @@ class Pairwise:
                 return
             if progress is not None and time.perf_counter() - last > 0.5:
                 last = time.perf_counter()
-                progress(self.count, len(self.work), self.depth(pair, key))
+                if progress(self.count, len(self.work), self.depth(pair, key)):
+                    self.complete, self.interrupted = False, True
+                    return
 
 
 def validate_pairwise(opts: CheckOptions, flag: str = "--pairwise") -> None:
@@ -365,7 +368,7 @@ def run_compositional(sc: Scenario, opts: CheckOptions, flag: str, method: str, 
     return res, model, quot, out
 
 
-def check_pairwise(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None
+def check_pairwise(sc: Scenario, opts: CheckOptions, progress: Progress | None = None
                    ) -> CheckResult:
     """The pairwise fixpoint of three robots on ``sc`` under ``opts``: ``complete`` and no
     ``abstract_violation`` is a proof that no reachable transition violates an invariant."""
@@ -380,14 +383,14 @@ def check_pairwise(sc: Scenario, opts: CheckOptions, progress: Callable[[int, in
     # counted, so not comparable with the explicit search's); edges: the expansions
     res.states, res.transitions, res.edges = pw.count, pw.transitions, pw.expansions
     res.depth = max((-1 - t[0] for c in pw.cls.values() for t in c.values()), default=0)
-    res.complete = pw.complete
+    res.complete, res.interrupted = pw.complete, pw.interrupted
     res.abstract_violation = str(pw.violation) if pw.violation else None
     res.tables = {"parts": len(quot._parts), "expansions": pw.expansions, "part_memo": len(quot._pmemo)}
     res.peak_mib = peak_rss_mib()
     return res
 
 
-def decide(res: CheckResult, sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None
+def decide(res: CheckResult, sc: Scenario, opts: CheckOptions, progress: Progress | None
            ) -> CheckResult:
     """A compositional proof's result, decided: as it is when no pair transition violates;
     otherwise the explicit search (safety only, same bounds) decides: its result, with the real
@@ -400,7 +403,7 @@ def decide(res: CheckResult, sc: Scenario, opts: CheckOptions, progress: Callabl
     return out
 
 
-def prove(sc: Scenario, opts: CheckOptions, progress: Callable[[int, int, int], None] | None = None
+def prove(sc: Scenario, opts: CheckOptions, progress: Progress | None = None
           ) -> CheckResult:
     """``fleet check --pairwise``: the pairwise proof, decided by :func:`decide`."""
     return decide(check_pairwise(sc, opts, progress), sc, opts, progress)

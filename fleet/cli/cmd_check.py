@@ -11,8 +11,12 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import signal
 import sys
 import time
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -166,16 +170,31 @@ def _options(args: argparse.Namespace) -> CheckOptions:
 
 
 class _Progress:
+    """The searches' progress callback (fleet.assurance.check.Progress): draws a line on stderr,
+    and answers True once a signal asked to stop (:meth:`interrupt`)."""
+
     def __init__(self, force: bool) -> None:
         self.enabled = force or sys.stderr.isatty()
         self.drawn = False
+        self.stop = False
 
-    def __call__(self, states: int, frontier: int, depth: int) -> None:
+    def __call__(self, states: int, frontier: int, depth: int) -> bool:
         if self.enabled:
             sys.stderr.write(f"\r  states {states}  frontier {frontier}  depth {depth}  "
                              f"peak {peak_rss_mib():.0f} MiB   ")
             sys.stderr.flush()
             self.drawn = True
+        return self.stop
+
+    def interrupt(self, signum: int, _frame: object) -> None:
+        """SIGINT/SIGTERM: only set the flag; the search stops within half a second and reports
+        what it reached (incomplete).  A second SIGINT aborts at once (the default handler)."""
+        self.stop = True
+        if signum == signal.SIGINT:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+        sys.stderr.write(f"\n  {signal.Signals(signum).name}: stopping the search, reporting what it reached"
+                         f"{' (Ctrl-C again to abort)' if signum == signal.SIGINT else ''}\n")
+        sys.stderr.flush()
 
     def close(self) -> None:
         if self.drawn:
@@ -186,7 +205,8 @@ class _Progress:
 def _line(r: CheckResult) -> str:
     if r.method in ("pairwise", "knowledge sets"):
         return _pairwise_line(r)
-    verdict = ("VIOLATION" if r.violation else "safe" if r.complete else "INCOMPLETE (bound hit)")
+    verdict = ("VIOLATION" if r.violation else "safe" if r.complete else
+               "INCOMPLETE (interrupted)" if r.interrupted else "INCOMPLETE (bound hit)")
     live = ("" if not r.complete or r.violation else f"  cannot-reach-goal states {r.stuck_states}"
             if r.liveness else "  liveness not computed")
     kind = " (lookahead classes)" if r.lookahead else ""
@@ -246,7 +266,7 @@ def _pairwise_line(r: CheckResult) -> str:
         verdict = f"INCONCLUSIVE (a violating pair transition, {r.abstract_violation}, not reached exactly)"
     else:
         verdict = ("safe (pairwise knowledge sets)" if ks else "safe (pairwise proof)") if r.complete \
-            else "INCOMPLETE (bound hit)"
+            else "INCOMPLETE (interrupted)" if r.interrupted else "INCOMPLETE (bound hit)"
     pairs = "  ".join(f"{k} {v}" for k, v in (r.pair_classes or {}).items())
     sizes = (f"pair cores {r.states} ({pairs})  knowledge {r.tables.get('knowledge', 0)}  "
              f"part inputs {r.tables.get('part_inputs', 0)}" if ks else
@@ -268,10 +288,30 @@ def _run(sc: Scenario, opts: CheckOptions, args: argparse.Namespace, bar: "_Prog
         bar.close()
 
 
+@contextmanager
+def _interruptible(bar: _Progress) -> Iterator[None]:
+    """SIGINT and SIGTERM set ``bar``'s stop flag while the searches run (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {s: signal.signal(s, bar.interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
 def cmd_check(args: argparse.Namespace) -> int:
     opts = _options(args)
     instances = _instances(args)
     bar = _Progress(args.progress)  # stderr: never mixed into --json's stdout
+    with _interruptible(bar):
+        return _check_all(args, opts, instances, bar)
+
+
+def _check_all(args: argparse.Namespace, opts: CheckOptions, instances: list[Scenario], bar: _Progress) -> int:
+    """Every instance's search, its line, the total and the files asked for; the exit status."""
     results: list[CheckResult] = []
     t0 = time.perf_counter()
     worst = 0
@@ -295,8 +335,8 @@ def cmd_check(args: argparse.Namespace) -> int:
             stuck_files += n
             if not args.json and not quiet:
                 print(f"  {n} stuck trace{'s' if n != 1 else ''} written to {args.stuck_traces}")
-        if r.violation and opts.mutant is None and len(instances) > 1:
-            pass  # keep going: report every instance
+        if bar.stop:
+            break  # interrupted: the total says so, the instances not reached are not counted
     total = {"instances": len(results), "states": sum(r.states for r in results),
              "transitions": sum(r.transitions for r in results), "seconds": round(time.perf_counter() - t0, 2),
              "violations": sum(r.violation is not None for r in results),
@@ -305,7 +345,8 @@ def cmd_check(args: argparse.Namespace) -> int:
              "stuck_states": sum(r.stuck_states for r in results),
              "liveness_not_computed": sum(not r.liveness for r in results),
              "pairwise_proofs": sum(r.method in ("pairwise", "knowledge sets") and r.complete for r in results),
-             "peak_mib": round(max((r.peak_mib for r in results), default=0.0), 1), "exit": worst}
+             "peak_mib": round(max((r.peak_mib for r in results), default=0.0), 1), "exit": worst,
+             "interrupted": bar.stop}
     if args.no_liveness:
         total["stuck_instances"] = total["stuck_states"] = None
     if args.json:
@@ -319,7 +360,8 @@ def cmd_check(args: argparse.Namespace) -> int:
             live += f"; proved pairwise: {total['pairwise_proofs']}"
         print(f"total: {total['instances']} instances, {total['states']} states, {total['transitions']} "
               f"transitions, {total['seconds']} s; violations {total['violations']}, incomplete "
-              f"{total['incomplete']}, {live}")
+              f"{total['incomplete']}, {live}"
+              + (f"; interrupted after {len(results)} of {len(instances)} instances" if bar.stop else ""))
     if first_bad is not None:
         sc, r = first_bad
         concrete = replace(opts, merge_timers=False)  # every trace is concrete (merged: the exact re-check's)
