@@ -409,8 +409,8 @@ class KnowledgeSets:
 
         Memoised per (robot, controller state, sensed code, knowledge set, delivery): the outcomes
         do not read the packet x sent, and the same set meets the same delivery again in other
-        pair cores and third packets (55 % of the calls on 3x3-centre-n3 beta reach at 3,000 pair
-        cores).  A hit has met every (knowledge, delivery) before, so no merge goes unaudited.
+        pair cores and third packets (55 % of the calls, 45 % of their iterations, on
+        3x3-centre-n3 beta reach at 3,000 pair cores).  A hit has met every (knowledge, delivery) before, so no merge goes unaudited.
         The memo is dropped whole when it holds ``RESOLVED_MAX`` sets (it is only a cache)."""
         out: dict[Key, Bits] = {}
         get = out.get

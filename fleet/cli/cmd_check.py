@@ -176,25 +176,35 @@ class _Progress:
     def __init__(self, force: bool) -> None:
         self.enabled = force or sys.stderr.isatty()
         self.drawn = False
-        self.stop = False
+        self.stop = 0        # the signal number that asked to stop, 0 for none
+        self.told = False    # the stop has been reported on stderr
 
     def __call__(self, states: int, frontier: int, depth: int) -> bool:
+        if self.stop:
+            self.tell()
+            return True
         if self.enabled:
             sys.stderr.write(f"\r  states {states}  frontier {frontier}  depth {depth}  "
                              f"peak {peak_rss_mib():.0f} MiB   ")
             sys.stderr.flush()
             self.drawn = True
-        return self.stop
+        return False
 
     def interrupt(self, signum: int, _frame: object) -> None:
-        """SIGINT/SIGTERM: only set the flag; the search stops within half a second and reports
-        what it reached (incomplete).  A second SIGINT aborts at once (the default handler)."""
-        self.stop = True
+        """SIGINT/SIGTERM: only set the flag (the search sees it at its next progress call, at
+        most half a second apart; :meth:`tell` writes the message outside the handler).  A second
+        SIGINT aborts at once (the default handler)."""
+        self.stop = signum
         if signum == signal.SIGINT:
             signal.signal(signal.SIGINT, signal.default_int_handler)
-        sys.stderr.write(f"\n  {signal.Signals(signum).name}: stopping the search, reporting what it reached"
-                         f"{' (Ctrl-C again to abort)' if signum == signal.SIGINT else ''}\n")
-        sys.stderr.flush()
+
+    def tell(self) -> None:
+        if self.stop and not self.told:
+            self.told = True
+            name = signal.Signals(self.stop).name
+            sys.stderr.write(f"\n  {name}: stopping the search, reporting what it reached"
+                             f"{' (Ctrl-C again to abort)' if self.stop == signal.SIGINT else ''}\n")
+            sys.stderr.flush()
 
     def close(self) -> None:
         if self.drawn:
@@ -263,7 +273,8 @@ def _pairwise_line(r: CheckResult) -> str:
     """The line of a compositional proof (``--pairwise`` or ``--knowledge-sets``)."""
     ks = r.method == "knowledge sets"
     if r.abstract_violation:
-        verdict = f"INCONCLUSIVE (a violating pair transition, {r.abstract_violation}, not reached exactly)"
+        verdict = (f"INCONCLUSIVE (a violating pair transition, {r.abstract_violation}, not reached exactly"
+                   f"{': the explicit search was interrupted' if r.interrupted else ''})")
     else:
         verdict = ("safe (pairwise knowledge sets)" if ks else "safe (pairwise proof)") if r.complete \
             else "INCOMPLETE (interrupted)" if r.interrupted else "INCOMPLETE (bound hit)"
@@ -294,7 +305,9 @@ def _interruptible(bar: _Progress) -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = {s: signal.signal(s, bar.interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
+    # a signal ignored by whoever started us (a background job's SIGINT) stays ignored
+    old = {s: signal.signal(s, bar.interrupt) for s in (signal.SIGINT, signal.SIGTERM)
+           if signal.getsignal(s) is not signal.SIG_IGN}
     try:
         yield
     finally:
@@ -336,6 +349,9 @@ def _check_all(args: argparse.Namespace, opts: CheckOptions, instances: list[Sce
             if not args.json and not quiet:
                 print(f"  {n} stuck trace{'s' if n != 1 else ''} written to {args.stuck_traces}")
         if bar.stop:
+            bar.tell()
+            if len(results) < len(instances):
+                worst = max(worst, 1)  # instances left unchecked: never "all safe"
             break  # interrupted: the total says so, the instances not reached are not counted
     total = {"instances": len(results), "states": sum(r.states for r in results),
              "transitions": sum(r.transitions for r in results), "seconds": round(time.perf_counter() - t0, 2),
@@ -346,7 +362,7 @@ def _check_all(args: argparse.Namespace, opts: CheckOptions, instances: list[Sce
              "liveness_not_computed": sum(not r.liveness for r in results),
              "pairwise_proofs": sum(r.method in ("pairwise", "knowledge sets") and r.complete for r in results),
              "peak_mib": round(max((r.peak_mib for r in results), default=0.0), 1), "exit": worst,
-             "interrupted": bar.stop}
+             "interrupted": bool(bar.stop)}
     if args.no_liveness:
         total["stuck_instances"] = total["stuck_states"] = None
     if args.json:

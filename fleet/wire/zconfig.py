@@ -33,7 +33,8 @@ _port_rng = random.SystemRandom()
 
 
 def _ephemeral_start() -> int:
-    """The first port of the kernel's ephemeral range (Linux; 49152, the IANA start, elsewhere)."""
+    """The first port of the kernel's ephemeral range: Linux's, else 49152 (the IANA start, and
+    macOS's and Windows' default; a BSD configured lower loses the protection, not correctness)."""
     try:
         return int(_EPHEMERAL_RANGE.read_text().split()[0])
     except (OSError, ValueError, IndexError):
@@ -60,9 +61,14 @@ def free_port(host: str = "127.0.0.1") -> int:
                     continue
             _handed.add(port)
             return port
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:   # no room below the range
-        s.bind((host, 0))
-        return s.getsockname()[1]
+    for _ in range(200):   # no room below the range (or it is used up): the kernel picks
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.bind((host, 0))
+            port = s.getsockname()[1]
+        if port != 7447 and port not in _handed:
+            _handed.add(port)
+            return port
+    raise OSError(f"no free TCP port on {host} that this process has not handed out already")
 
 
 def check_endpoint(ep: str, option: str = "--connect") -> str:
