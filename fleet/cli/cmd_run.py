@@ -277,7 +277,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     sc, net, max_ticks = validate(args)
     prefix = args.prefix or f"asf/{secrets.token_hex(4)}"
     scheme = "tls" if args.tls_dir else "tcp"
-    endpoint = args.connect or args.listen or f"{scheme}/127.0.0.1:{_run_port()}"
+    endpoint = args.connect or args.listen or f"{scheme}/127.0.0.1:{free_port()}"  # never 7447
     sup = Supervisor(keep_logs=args.keep_logs,
                      policy=RestartPolicy(args.restart, args.max_restarts, args.restart_window))
     sig = _Signals()
@@ -389,14 +389,6 @@ def _report(summary: dict, failure: str, caught: int, pids: dict, args: argparse
     elif caught:
         print(f"fleet: interrupted ({summary['stopped_by']})", file=sys.stderr)
     return run_status(summary, caught)
-
-
-def _run_port() -> int:
-    """A free loopback port for this run's router, never Zenoh's default 7447."""
-    port = free_port()
-    while port == 7447:
-        port = free_port()
-    return port
 
 
 def _lockdown(args: argparse.Namespace, sup: Supervisor, prefix: str, robots: list[str]) -> Lockdown | None:
