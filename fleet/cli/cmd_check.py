@@ -212,11 +212,15 @@ class _Progress:
             self.drawn = False
 
 
+def _incomplete(r: CheckResult) -> str:
+    """The verdict of a search that stopped before its fixpoint: why it stopped."""
+    return "INCOMPLETE (interrupted)" if r.interrupted else "INCOMPLETE (bound hit)"
+
+
 def _line(r: CheckResult) -> str:
     if r.method in ("pairwise", "knowledge sets"):
         return _pairwise_line(r)
-    verdict = ("VIOLATION" if r.violation else "safe" if r.complete else
-               "INCOMPLETE (interrupted)" if r.interrupted else "INCOMPLETE (bound hit)")
+    verdict = "VIOLATION" if r.violation else "safe" if r.complete else _incomplete(r)
     live = ("" if not r.complete or r.violation else f"  cannot-reach-goal states {r.stuck_states}"
             if r.liveness else "  liveness not computed")
     kind = " (lookahead classes)" if r.lookahead else ""
@@ -277,7 +281,7 @@ def _pairwise_line(r: CheckResult) -> str:
                    f"{': the explicit search was interrupted' if r.interrupted else ''})")
     else:
         verdict = ("safe (pairwise knowledge sets)" if ks else "safe (pairwise proof)") if r.complete \
-            else "INCOMPLETE (interrupted)" if r.interrupted else "INCOMPLETE (bound hit)"
+            else _incomplete(r)
     pairs = "  ".join(f"{k} {v}" for k, v in (r.pair_classes or {}).items())
     sizes = (f"pair cores {r.states} ({pairs})  knowledge {r.tables.get('knowledge', 0)}  "
              f"part inputs {r.tables.get('part_inputs', 0)}" if ks else
