@@ -119,6 +119,7 @@ class KnowledgeSets:
         self._absorb_memo: dict[int, int | None] = {}   # (know << 32) | delivery -> after
         self._afters = _Table()   # knowledge after the deliveries: (memory, monitor row)
         self._after_part: dict[tuple, dict[int, int]] = {}   # (n, core) -> after -> part
+        self._met: dict[tuple, Bits] = {}   # (n, state, sensed, delivery) -> the knowledge met there
         self.parts_computed = 0
         # the audit of merged parts (_merged): the first ones, then a sample through the run
         self.audit_first, self.audit_every = AUDIT_FIRST, AUDIT_EVERY
@@ -410,8 +411,9 @@ class KnowledgeSets:
         Memoised per (robot, controller state, sensed code, knowledge set, delivery): the outcomes
         do not read the packet x sent, and the same set meets the same delivery again in other
         pair cores and third packets (55 % of the calls, 45 % of their iterations, on
-        3x3-centre-n3 beta reach at 3,000 pair cores).  A hit has met every (knowledge, delivery) before, so no merge goes unaudited.
-        The memo is dropped whole when it holds ``RESOLVED_MAX`` sets (it is only a cache)."""
+        3x3-centre-n3 beta reach at 3,000 pair cores).  A hit's (knowledge, delivery) were all met
+        at this core before (``_met``), so a hit makes no merge of its own.  The memo is dropped
+        whole when it holds ``RESOLVED_MAX`` sets (it is only a cache)."""
         out: dict[Key, Bits] = {}
         get = out.get
         memo = self._resolved
@@ -421,7 +423,7 @@ class KnowledgeSets:
             if one is None:
                 if len(memo) >= RESOLVED_MAX:
                     memo.clear()
-                one = memo[mk] = self._resolve_one(n, x, self.members(n, x[0], ks), g)
+                one = memo[mk] = self._resolve_one(n, x, ks, g)
             if not out:
                 out.update(one)
                 continue
@@ -429,24 +431,38 @@ class KnowledgeSets:
                 out[key] = get(key, 0) | nk
         return out
 
-    def _resolve_one(self, n: int, x: Core, knows: tuple[Know, ...], g: int) -> dict[Key, Bits]:
-        """Robot index n's outcomes from core x over its knowledge ``knows`` with delivery g."""
+    def _resolve_one(self, n: int, x: Core, ks: Bits, g: int) -> dict[Key, Bits]:
+        """Robot index n's outcomes from core x over its knowledge set ``ks`` with delivery g.
+
+        Under ``reach`` (``absorb``) a (knowledge, delivery) first met *at this core* whose
+        knowledge after the deliveries already has a part here, computed from another knowledge,
+        is a merge (:meth:`_merged`, audited by sample); ``_met`` holds, per (robot, controller
+        state, sensed code, delivery), the knowledge met there as a bit set, so a merge is counted
+        at every core it is made at, not only at the first core its (knowledge, delivery) meets."""
         out: dict[Key, Bits] = {}
         get = out.get
         if not self.absorb:
-            for know in knows:
+            for know in self.members(n, x[0], ks):
                 for key, nk in self._outs(n, x, know, g):
                     out[key] = get(key, 0) | nk
             return out
         # the hot loop of the fixpoint: (knowledge, delivery) -> the knowledge after it (_absorbed)
         # -> the part; knowledge that one delivery leaves alike has one set of outcomes
         memo, parts = self._absorb_memo, self._after_part.setdefault((n, x[0], x[1]), {})
+        mk = (n, x[0], x[1], g)
+        met = self._met.get(mk, 0)
+        self._met[mk] = met | ks
+        numbered = self._numbered[(n, x[0])]
         afters = set()
-        for know in knows:
+        bits = ks
+        while bits:
+            low = bits & -bits
+            bits ^= low
+            fresh = not met & low  # first met here: a reuse of another knowledge's part is a merge
+            know = numbered[low.bit_length() - 1]
             k = (know << 32) | g
             after = memo.get(k, _MISS)
-            fresh = after is _MISS  # a new (knowledge, delivery): its after determines the delivery
-            if fresh:
+            if after is _MISS:
                 after = memo[k] = self._absorbed(know, g)
             if after is None:
                 outs = self._outs(n, x, know, g)

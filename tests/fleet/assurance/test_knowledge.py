@@ -176,18 +176,40 @@ def _audit_all(name: str, shield: str, mutant: str | None = None, max_states: in
 
 
 @pytest.mark.parametrize("name,shield,mutant,max_states,merges", [
-    ("2x2", "beta", None, None, 154), ("t-junction", "beta", None, None, 11574),
-    ("3x3-centre", "alpha", None, None, 2978), ("3x3-centre", "beta", None, 600, 13090),
-    ("2x3", "beta", None, 600, 7914), ("t-junction", "beta", "no-widening", None, 55),
-    ("2x2", "beta", "ignore-next", None, 154)])
+    ("2x2", "beta", None, None, 237), ("t-junction", "beta", None, None, 23561),
+    ("3x3-centre", "alpha", None, None, 5007), ("3x3-centre", "beta", None, 600, 40930),
+    ("2x3", "beta", None, 600, 41849), ("t-junction", "beta", "no-widening", None, 64),
+    ("2x2", "beta", "ignore-next", None, 237)])
 def test_every_merge_of_the_memo_is_the_plain_computation(name, shield, mutant, max_states, merges):
     """The lemma of KnowledgeSets._absorbed where it is used: every (knowledge, delivery) whose part
-    the memo takes from another knowledge when it is first met, recomputed from its own knowledge with the real (or
-    mutant) step() and the monitor, gives the same part (outcomes, verdicts, monitor row).  The
+    the memo takes from another knowledge when it is first met at a core (at every core it meets),
+    recomputed from its own knowledge with the real (or mutant) step() and the monitor, gives the
+    same part (outcomes, verdicts, monitor row).  The
     instances include 3x3-centre-n3 and 2x3-n3 beta reach (the first 600 pair cores: trajectories,
     yields, blocked sets)."""
     ks = _audit_all(name, shield, mutant, max_states)
     assert ks.audited == ks.merges == merges
+
+
+def test_a_merge_is_audited_at_every_core_it_is_made_at(monkeypatch):
+    """A (knowledge, delivery) met again at another core of its robot may take its part there from
+    another knowledge: that reuse is a merge too, counted and audited (it once went unaudited).
+    On T-junction-n3 beta reach, merges of one (knowledge, delivery) at two or more cores occur,
+    each is recomputed equal, and no (robot, core, knowledge, delivery) is merged twice."""
+    seen: list[tuple] = []
+    real = KnowledgeSets._merged
+
+    def record(self, n, x, know, got, p):
+        seen.append((n, x[0], x[1], know, got))
+        real(self, n, x, know, got, p)
+    monkeypatch.setattr(KnowledgeSets, "_merged", record)
+    ks = _audit_all("t-junction", "beta")
+    assert ks.complete and ks.audited == ks.merges == len(seen) == len(set(seen))
+    cores: dict[tuple, set] = {}
+    for n, sid, scode, know, got in seen:
+        cores.setdefault((n, know, got), set()).add((sid, scode))
+    again = sum(len(c) - 1 for c in cores.values())
+    assert again > 1000, again
 
 
 def test_the_knowledge_after_the_deliveries_is_what_update_memory_and_the_ledger_make():
