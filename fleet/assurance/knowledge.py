@@ -43,9 +43,12 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from dataclasses import replace
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
 from itertools import product
 
+from fleet.assurance import checkpoint
 from fleet.assurance.check import (
     BASE,
     M32,
@@ -131,6 +134,9 @@ class KnowledgeSets:
         self.expansions = self.transitions = self.count = 0
         self.complete = True
         self.interrupted = False     # the progress callback asked to stop
+        self.capped = False          # a pair core was refused at max_states
+        self.started = False         # the initial state's pair cores are in (run goes on from here)
+        self.seconds_before = 0.0    # the search's time in earlier runs (resumed from a checkpoint)
         self.violation: AbstractViolation | None = None
 
     # ----- robot states: core and knowledge -----
@@ -289,6 +295,7 @@ class KnowledgeSets:
         if ent is None:
             if self.max_states is not None and self.count >= self.max_states:
                 self.complete = False
+                self.capped = True   # a core refused: no later run of this search can be complete
                 return
             ent = self.cores[pair][key] = [0, 0, depth]
             self.count += 1
@@ -491,9 +498,40 @@ class KnowledgeSets:
             hit = self._viol_memo[vk] = check_tick(BASE, before, after, announced, {}, {}, why)
         return hit
 
-    def run(self, progress: Progress | None = None) -> None:
-        """The fixpoint from the initial state (stops at the first violation).  Depths are
-        discovery depths (upper bounds on the tick a pair core is first reached)."""
+    def run(self, progress: Progress | None = None, pause: Callable[["KnowledgeSets"], None] | None = None,
+            every: float = 0.0) -> None:
+        """The fixpoint from the initial state (stops at the first violation), or from where an
+        earlier run stopped (a search resumed from a checkpoint goes on with its worklist).
+        ``pause(self)`` is called between two expansions every ``every`` seconds (a checkpoint).
+        Depths are discovery depths (upper bounds on the tick a pair core is first reached)."""
+        if not self.started:
+            self._seed()
+            self.started = True
+        self.complete, self.interrupted = not self.capped, False
+        last = paused = time.perf_counter()
+        while self.work:
+            t = self.work.popleft()
+            self._queued.discard(t)
+            pair, key = t
+            self.expansions += 1
+            viols = self.expand(pair, key)
+            if viols:
+                ids = (self.m.roster[pair[0]], self.m.roster[pair[1]])
+                self.violation = AbstractViolation(ids, viols[0], self.cores[pair][key][2], "pair core")
+                self.complete = False
+                return
+            now = time.perf_counter()
+            if progress is not None and now - last > 0.5:
+                last = now
+                if progress(self.count, len(self.work), self.cores[pair][key][2]):
+                    self.complete, self.interrupted = False, True
+                    return
+            if pause is not None and now - paused > every:
+                pause(self)
+                paused = time.perf_counter()
+
+    def _seed(self) -> None:
+        """The initial state's projections: one pair core per pair, with its knowledge."""
         m, q = self.m, self.q
         ck = m.canon(m.initial())
         if ck & M32 != m._multiset(()):  # pragma: no cover - nothing is in flight at tick 0
@@ -506,23 +544,6 @@ class KnowledgeSets:
             ks.append(self.bit(n, sid, self.knows.add((mid, q._rows.add(lm[n]) if lm else 0))))
         for a, b in PAIRS:
             self.add((a, b), xs[a], xs[b], ks[a], ks[b], 0)
-        last = 0.0
-        while self.work:
-            t = self.work.popleft()
-            self._queued.discard(t)
-            pair, key = t
-            self.expansions += 1
-            viols = self.expand(pair, key)
-            if viols:
-                ids = (m.roster[pair[0]], m.roster[pair[1]])
-                self.violation = AbstractViolation(ids, viols[0], self.cores[pair][key][2], "pair core")
-                self.complete = False
-                return
-            if progress is not None and time.perf_counter() - last > 0.5:
-                last = time.perf_counter()
-                if progress(self.count, len(self.work), self.cores[pair][key][2]):
-                    self.complete, self.interrupted = False, True
-                    return
 
     def knowledge(self) -> int:
         """The knowledge held in all pair cores (both sides)."""
@@ -534,17 +555,60 @@ def validate_knowledge(opts: CheckOptions) -> None:
     validate_pairwise(opts, "--knowledge-sets")
 
 
+@dataclass(frozen=True)
+class Checkpointing:
+    """Where a long knowledge-set search keeps its checkpoints (fleet/assurance/checkpoint.py):
+    ``path`` written every ``every`` seconds and when the search is interrupted; ``resume`` the
+    checkpoint to go on from (it may be ``path`` itself); ``tell`` reports each write."""
+
+    path: Path | None = None
+    every: float = 1800.0
+    resume: Path | None = None
+    tell: Callable[[str], None] = lambda _msg: None
+
+
 def check_knowledge(sc: Scenario, opts: CheckOptions, progress: Progress | None = None,
-                    absorb: bool = True) -> CheckResult:
+                    absorb: bool = True, ckpt: Checkpointing | None = None) -> CheckResult:
     """The knowledge-set fixpoint of three robots on ``sc`` under ``opts``: ``complete`` and no
     ``abstract_violation`` is a proof that no reachable transition violates an invariant.
-    ``absorb=False``: without the memo on the knowledge after the deliveries (a baseline)."""
+    ``absorb=False``: without the memo on the knowledge after the deliveries (a baseline).
+    ``ckpt``: checkpoints to write, or one to resume from (the same fixpoint as one run)."""
+    ckpt = ckpt or Checkpointing()
+    expect = {"method": "knowledge sets", "digest": checkpoint.code_digest(), "instance": checkpoint.instance_of(sc),
+              "options": checkpoint.options_of(opts), "absorb": absorb}
+    t0 = time.perf_counter()
+
+    def save(ks: KnowledgeSets) -> None:
+        if ckpt.path is None or ks.capped:
+            return
+        header = {**expect, "pair_cores": ks.count, "queued": len(ks.work), "expansions": ks.expansions,
+                  "transitions": ks.transitions, "max_states": ks.max_states, "capped": ks.capped,
+                  "seconds": round(ks.seconds_before + time.perf_counter() - t0, 1),
+                  "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        size = checkpoint.save(ckpt.path, header, ks)
+        ckpt.tell(f"checkpoint {ckpt.path}: {ks.count} pair cores, {len(ks.work)} queued, {size / 2**20:.0f} MiB")
+
     def solve(quot: Quotient) -> KnowledgeSets:
-        ks = KnowledgeSets(quot, opts.max_states, absorb)
-        ks.run(progress)
+        if ckpt.resume is not None:
+            header, ks = checkpoint.load(ckpt.resume, expect)
+            if not isinstance(ks, KnowledgeSets):
+                raise UserError("--resume", f"{ckpt.resume} holds no knowledge-set search")
+            ks.max_states, ks.seconds_before = opts.max_states, float(header.get("seconds", 0.0))
+            ckpt.tell(f"resumed {ckpt.resume}: {ks.count} pair cores, {len(ks.work)} queued, "
+                      f"{ks.seconds_before:.0f} s of search so far")
+        else:
+            ks = KnowledgeSets(quot, opts.max_states, absorb)
+        ks.run(progress, save if ckpt.path is not None else None, ckpt.every)
+        if ckpt.path is not None and ks.capped:
+            ckpt.tell(f"no checkpoint written to {ckpt.path}: the search refused pair cores at --max-states "
+                      f"{ks.max_states}, so it could not be resumed to a proof")
+        elif ks.interrupted:
+            save(ks)
         return ks
 
-    res, model, quot, ks = run_compositional(sc, opts, "--knowledge-sets", "knowledge sets", solve)
+    res, _model, _quot, ks = run_compositional(sc, opts, "--knowledge-sets", "knowledge sets", solve)
+    model, quot = ks.m, ks.q   # a resumed search's own (the fresh ones were not searched)
+    res.step_calls, res.memo_hits = model.step_calls, model.memo_hits
     res.pair_classes = {f"MR{model.roster[a]}-MR{model.roster[b]}": len(ks.cores[(a, b)]) for a, b in PAIRS}
     # states: the pair cores; transitions: the pair transitions (not comparable with the explicit
     # search's resolutions); edges: the expansions
@@ -554,16 +618,17 @@ def check_knowledge(sc: Scenario, opts: CheckOptions, progress: Progress | None 
     res.abstract_violation = str(ks.violation) if ks.violation else None
     res.tables = {"knowledge": ks.knowledge(), "parts": len(quot._parts), "part_inputs": ks.parts_computed,
                   "merged_inputs": ks.merges, "audited": ks.audited,
-                  "states_without_memory": len(ks.states), "memories": len(ks.memories)}
+                  "states_without_memory": len(ks.states), "memories": len(ks.memories),
+                  "seconds_all_runs": round(ks.seconds_before + res.seconds, 1)}
     res.peak_mib = peak_rss_mib()
     return res
 
 
-def prove(sc: Scenario, opts: CheckOptions, progress: Progress | None = None
-          ) -> CheckResult:
+def prove(sc: Scenario, opts: CheckOptions, progress: Progress | None = None,
+          ckpt: Checkpointing | None = None) -> CheckResult:
     """``fleet check --knowledge-sets``: the proof, decided as ``--pairwise``'s
     (:func:`fleet.assurance.pairwise.decide`: a violating pair transition goes to the explicit search)."""
-    return decide(check_knowledge(sc, opts, progress), sc, opts, progress)
+    return decide(check_knowledge(sc, opts, progress, ckpt=ckpt), sc, opts, progress)
 
 
-__all__ = ["NONE", "AbstractViolation", "KnowledgeSets", "check_knowledge", "prove", "validate_knowledge"]
+__all__ = ["NONE", "AbstractViolation", "Checkpointing", "KnowledgeSets", "check_knowledge", "prove", "validate_knowledge"]

@@ -90,7 +90,7 @@ class Quotient:
         self._smemo: dict[int, tuple[tuple[int, ...], int]] = {}   # multiset id -> split
         self._splits: dict[tuple, tuple] = {}                        # interned splits
         self._fmemo: dict[tuple, tuple] = {}                         # link fates -> splits
-        self._goal = {i: model.cfgs[i].controller.at_goal for i in self.roster}
+        self._goal = {i: model.cfgs[i].controller for i in self.roster}  # objects, not bound methods: checkpoints
         self._dmemo: dict[tuple, tuple] = {}                         # sent packets -> deliveries
         self._empty = model._multiset(())                            # nothing left in flight
         # the factored deliveries (nothing late); CheckOptions(factored=False) joins every link-fate
@@ -274,7 +274,7 @@ class Quotient:
                 if viols is None:
                     why = {i: WHY[whys[n][c]] for n, (i, c) in enumerate(zip(roster, cells)) if c != before[i]}
                     viols = vmemo[cells] = check_tick(BASE, before, dict(zip(roster, cells)), announced, {}, {}, why)
-                at_goal = all(goal[i](sdec[s]) for i, s in zip(roster, scodes))
+                at_goal = all(goal[i].at_goal(sdec[s]) for i, s in zip(roster, scodes))
                 if factored:
                     succ = self._product(rids, scodes, self._deliveries(tuple(sent)), rows)
                 else:
@@ -286,7 +286,7 @@ class Quotient:
         return tuple(self._parts.items[(key >> sh) & M32].cell for sh in self._sh)
 
     def at_goal(self, key: int) -> bool:
-        return all(self._goal[i](self.m._sdec[self._parts.items[(key >> sh) & M32].scode])
+        return all(self._goal[i].at_goal(self.m._sdec[self._parts.items[(key >> sh) & M32].scode])
                    for i, sh in zip(self.roster, self._sh))
 
     # ----- traces -----

@@ -33,7 +33,7 @@ from fleet.assurance.check import (
     suite_scenario,
     write_counterexample,
 )
-from fleet.assurance import knowledge
+from fleet.assurance import checkpoint, knowledge
 from fleet.assurance.pairwise import prove, validate_pairwise
 from fleet.mission.scenario import Scenario, load_map_file, load_scenario, resolve_mapf_file
 from fleet.wire.errors import UserError
@@ -76,6 +76,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--merge-timers", action="store_true",
                    help="safety only: one state for a yield timer of 1..yield_hold-1, which may then expire at "
                         "any tick (an over-approximation: a violation found is re-checked exactly)")
+    p.add_argument("--checkpoint", metavar="FILE",
+                   help="--knowledge-sets: keep the search in FILE (every --checkpoint-every minutes and when "
+                        "stopped by Ctrl-C or SIGTERM), to go on later with --resume FILE")
+    p.add_argument("--checkpoint-every", type=float, default=30.0, metavar="MIN",
+                   help="minutes between two checkpoints (default 30)")
+    p.add_argument("--resume", metavar="FILE",
+                   help="--knowledge-sets: go on with the search kept in checkpoint FILE (same instance, "
+                        "options and code; --max-states may be raised)")
     p.add_argument("--json", action="store_true", help="one JSON object per instance, then a total line")
     p.add_argument("--counterexample", metavar="FILE.mcap", help="write the shortest counterexample as MCAP")
     p.add_argument("--stuck-traces", metavar="DIR",
@@ -206,6 +214,12 @@ class _Progress:
                              f"{' (Ctrl-C again to abort)' if self.stop == signal.SIGINT else ''}\n")
             sys.stderr.flush()
 
+    def note(self, msg: str) -> None:
+        """A line on stderr beside the bar (a checkpoint written or resumed)."""
+        sys.stderr.write(("\n" if self.drawn else "") + f"  {msg}\n")
+        sys.stderr.flush()
+        self.drawn = False
+
     def close(self) -> None:
         if self.drawn:
             sys.stderr.write("\n")
@@ -292,12 +306,42 @@ def _pairwise_line(r: CheckResult) -> str:
             f"{', merged yield timers' if r.merged_timers else ''})")
 
 
-def _run(sc: Scenario, opts: CheckOptions, args: argparse.Namespace, bar: "_Progress") -> CheckResult:
+def _checkpointing(args: argparse.Namespace, instances: list[Scenario], bar: "_Progress"
+                   ) -> knowledge.Checkpointing | None:
+    """``--checkpoint``/``--resume``, checked before any search: one three-robot instance under
+    ``--knowledge-sets``, a checkpoint file that can be written (tried now, not after hours)."""
+    if args.checkpoint is None and args.resume is None:
+        return None
+    flag = "--checkpoint" if args.checkpoint is not None else "--resume"
+    if not args.knowledge_sets:
+        raise UserError(flag, "only the --knowledge-sets search keeps checkpoints")
+    if len(instances) != 1 or len(instances[0].robots) != 3:
+        raise UserError(flag, "checkpoints one three-robot instance (--scenario NAME --robots 3), not a suite")
+    if not args.checkpoint_every > 0:
+        raise UserError("--checkpoint-every", f"expected minutes > 0, got {args.checkpoint_every}")
+    path = Path(args.checkpoint) if args.checkpoint else None
+    if path is not None:
+        if path.is_dir():
+            raise UserError("--checkpoint", f"{path} is a directory; give a file name")
+        probe = path.with_name(path.name + ".tmp")
+        try:
+            probe.open("ab").close()
+            probe.unlink()
+        except OSError as exc:
+            raise UserError("--checkpoint", f"cannot write {probe}: {exc.strerror or exc}") from None
+    resume = Path(args.resume) if args.resume else None
+    if resume is not None:
+        checkpoint.read_header(resume)  # a missing or foreign file is refused before the model is built
+    return knowledge.Checkpointing(path, 60.0 * args.checkpoint_every, resume, bar.note)
+
+
+def _run(sc: Scenario, opts: CheckOptions, args: argparse.Namespace, bar: "_Progress",
+         ckpt: knowledge.Checkpointing | None = None) -> CheckResult:
     try:
         if args.pairwise and len(sc.robots) == 3:
             return prove(sc, opts, progress=bar)
         if args.knowledge_sets and len(sc.robots) == 3:
-            return knowledge.prove(sc, opts, progress=bar)
+            return knowledge.prove(sc, opts, progress=bar, ckpt=ckpt)
         return check(sc, opts, progress=bar)
     finally:
         bar.close()
@@ -323,11 +367,13 @@ def cmd_check(args: argparse.Namespace) -> int:
     opts = _options(args)
     instances = _instances(args)
     bar = _Progress(args.progress)  # stderr: never mixed into --json's stdout
+    ckpt = _checkpointing(args, instances, bar)
     with _interruptible(bar):
-        return _check_all(args, opts, instances, bar)
+        return _check_all(args, opts, instances, bar, ckpt)
 
 
-def _check_all(args: argparse.Namespace, opts: CheckOptions, instances: list[Scenario], bar: _Progress) -> int:
+def _check_all(args: argparse.Namespace, opts: CheckOptions, instances: list[Scenario], bar: _Progress,
+               ckpt: knowledge.Checkpointing | None = None) -> int:
     """Every instance's search, its line, the total and the files asked for; the exit status."""
     results: list[CheckResult] = []
     t0 = time.perf_counter()
@@ -336,7 +382,7 @@ def _check_all(args: argparse.Namespace, opts: CheckOptions, instances: list[Sce
     stuck_files = 0
     quiet = len(instances) > 20 and not args.json
     for sc in instances:
-        r = _run(sc, opts, args, bar)
+        r = _run(sc, opts, args, bar, ckpt)
         results.append(r)
         worst = max(worst, r.exit_status)
         if r.violation and first_bad is None:

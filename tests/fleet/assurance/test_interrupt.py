@@ -95,8 +95,8 @@ def test_an_interrupted_suite_never_exits_0(capsys: pytest.CaptureFixture[str]) 
 
     real = cmd_check._run
 
-    def run_then_signal(sc, opts, args, bar):
-        r = real(sc, opts, args, bar)
+    def run_then_signal(sc, opts, args, bar, *rest):
+        r = real(sc, opts, args, bar, *rest)
         bar.interrupt(signal.SIGTERM, None)   # as the handler would, between two instances
         return r
 

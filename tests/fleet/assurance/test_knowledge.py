@@ -363,8 +363,8 @@ def test_every_mutant_is_found_exactly_where_the_explicit_search_finds_it(mutant
 def test_a_violation_the_explicit_search_cannot_confirm_is_inconclusive(monkeypatch):
     real = knowledge_mod.check_knowledge
 
-    def spurious(sc, opts, progress=None):
-        r = real(sc, opts, progress)
+    def spurious(sc, opts, progress=None, **kw):
+        r = real(sc, opts, progress, **kw)
         r.abstract_violation, r.complete = "MR1-MR2 (a pair core of depth 3): made up", False
         return r
 
