@@ -29,9 +29,11 @@ import io
 import json
 import os
 import pickle
-from collections.abc import Mapping
-from dataclasses import asdict
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 from fleet.mission.scenario import Scenario
 from fleet.wire.errors import UserError
@@ -45,11 +47,14 @@ ALLOWED_BUILTINS = {("collections", "deque"), ("builtins", "set"), ("builtins", 
 
 
 def code_digest() -> str:
-    """SHA-256 over the path and code of every ``.py`` file of :data:`SOURCES` (sorted); the code
-    is the syntax tree without docstrings, so comments, docstrings and layout may change."""
+    """SHA-256 over the path and code of every ``.py`` file of :data:`SOURCES` (sorted) but this
+    one; the code is the syntax tree without docstrings, so comments, docstrings and layout may
+    change."""
     h = hashlib.sha256()
     for src in SOURCES:
         for f in sorted((ROOT / src).rglob("*.py")):
+            if f.resolve() == Path(__file__).resolve():
+                continue  # this file writes and reads checkpoints; the fixpoint is not a function of it
             h.update(f.relative_to(ROOT).as_posix().encode() + b"\0" + _code(f.read_bytes()).encode() + b"\0")
     return h.hexdigest()
 
@@ -180,4 +185,53 @@ def _differs(key: str, have: object, want: object) -> str:
     return f"another {key}: {have!r} (now {want!r})"
 
 
-__all__ = ["MAGIC", "code_digest", "instance_of", "load", "options_of", "read_header", "save"]
+@dataclass(frozen=True)
+class Checkpointing:
+    """Where a long knowledge-set search keeps its checkpoints: ``path`` written every ``every``
+    seconds and when the search is interrupted; ``resume`` the checkpoint to go on from (it may
+    be ``path`` itself); ``tell`` reports each write and resume."""
+
+    path: Path | None = None
+    every: float = 1800.0
+    resume: Path | None = None
+    tell: Callable[[str], None] = lambda _msg: None
+
+
+def kept_run(ckpt: Checkpointing, sc: Scenario, opts: object, absorb: bool, fresh: Callable[[], Any],
+             progress: Callable | None, cls: type) -> Any:
+    """Run a knowledge-set search (``fresh()``, or the one resumed from ``ckpt.resume``, which must
+    be a ``cls``) with checkpoints: every ``ckpt.every`` seconds between two expansions, and when
+    it is interrupted; none once it has refused a pair core at its state bound (said why)."""
+    expect = {"method": "knowledge sets", "digest": code_digest(), "instance": instance_of(sc),
+              "options": options_of(opts), "absorb": absorb}
+    t0 = time.perf_counter()
+
+    def keep(ks: Any) -> None:
+        if ckpt.path is None or ks.capped:
+            return
+        header = {**expect, "pair_cores": ks.count, "queued": len(ks.work), "expansions": ks.expansions,
+                  "transitions": ks.transitions, "max_states": ks.max_states, "capped": ks.capped,
+                  "seconds": round(ks.seconds_before + time.perf_counter() - t0, 1),
+                  "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        size = save(ckpt.path, header, ks)
+        ckpt.tell(f"checkpoint {ckpt.path}: {ks.count} pair cores, {len(ks.work)} queued, {size / 2**20:.0f} MiB")
+
+    if ckpt.resume is not None:
+        header, ks = load(ckpt.resume, expect)
+        if not isinstance(ks, cls):
+            raise UserError("--resume", f"{ckpt.resume} holds no knowledge-set search")
+        ks.max_states, ks.seconds_before = opts.max_states, float(header.get("seconds", 0.0))
+        ckpt.tell(f"resumed {ckpt.resume}: {ks.count} pair cores, {len(ks.work)} queued, "
+                  f"{ks.seconds_before:.0f} s of search so far")
+    else:
+        ks = fresh()
+    ks.run(progress, keep if ckpt.path is not None else None, ckpt.every)
+    if ckpt.path is not None and ks.capped:
+        ckpt.tell(f"no checkpoint written to {ckpt.path}: the search refused pair cores at --max-states "
+                  f"{ks.max_states}, so it could not be resumed to a proof")
+    elif ks.interrupted:
+        keep(ks)
+    return ks
+
+
+__all__ = ["MAGIC", "Checkpointing", "code_digest", "kept_run", "instance_of", "load", "options_of", "read_header", "save"]

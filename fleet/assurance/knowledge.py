@@ -44,8 +44,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, replace
-from pathlib import Path
+from dataclasses import replace
 from itertools import product
 
 from fleet.assurance import checkpoint
@@ -555,55 +554,19 @@ def validate_knowledge(opts: CheckOptions) -> None:
     validate_pairwise(opts, "--knowledge-sets")
 
 
-@dataclass(frozen=True)
-class Checkpointing:
-    """Where a long knowledge-set search keeps its checkpoints (fleet/assurance/checkpoint.py):
-    ``path`` written every ``every`` seconds and when the search is interrupted; ``resume`` the
-    checkpoint to go on from (it may be ``path`` itself); ``tell`` reports each write."""
-
-    path: Path | None = None
-    every: float = 1800.0
-    resume: Path | None = None
-    tell: Callable[[str], None] = lambda _msg: None
-
-
 def check_knowledge(sc: Scenario, opts: CheckOptions, progress: Progress | None = None,
-                    absorb: bool = True, ckpt: Checkpointing | None = None) -> CheckResult:
+                    absorb: bool = True, ckpt: checkpoint.Checkpointing | None = None) -> CheckResult:
     """The knowledge-set fixpoint of three robots on ``sc`` under ``opts``: ``complete`` and no
     ``abstract_violation`` is a proof that no reachable transition violates an invariant.
     ``absorb=False``: without the memo on the knowledge after the deliveries (a baseline).
     ``ckpt``: checkpoints to write, or one to resume from (the same fixpoint as one run)."""
-    ckpt = ckpt or Checkpointing()
-    expect = {"method": "knowledge sets", "digest": checkpoint.code_digest(), "instance": checkpoint.instance_of(sc),
-              "options": checkpoint.options_of(opts), "absorb": absorb}
-    t0 = time.perf_counter()
-
-    def save(ks: KnowledgeSets) -> None:
-        if ckpt.path is None or ks.capped:
-            return
-        header = {**expect, "pair_cores": ks.count, "queued": len(ks.work), "expansions": ks.expansions,
-                  "transitions": ks.transitions, "max_states": ks.max_states, "capped": ks.capped,
-                  "seconds": round(ks.seconds_before + time.perf_counter() - t0, 1),
-                  "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-        size = checkpoint.save(ckpt.path, header, ks)
-        ckpt.tell(f"checkpoint {ckpt.path}: {ks.count} pair cores, {len(ks.work)} queued, {size / 2**20:.0f} MiB")
-
     def solve(quot: Quotient) -> KnowledgeSets:
-        if ckpt.resume is not None:
-            header, ks = checkpoint.load(ckpt.resume, expect)
-            if not isinstance(ks, KnowledgeSets):
-                raise UserError("--resume", f"{ckpt.resume} holds no knowledge-set search")
-            ks.max_states, ks.seconds_before = opts.max_states, float(header.get("seconds", 0.0))
-            ckpt.tell(f"resumed {ckpt.resume}: {ks.count} pair cores, {len(ks.work)} queued, "
-                      f"{ks.seconds_before:.0f} s of search so far")
-        else:
-            ks = KnowledgeSets(quot, opts.max_states, absorb)
-        ks.run(progress, save if ckpt.path is not None else None, ckpt.every)
-        if ckpt.path is not None and ks.capped:
-            ckpt.tell(f"no checkpoint written to {ckpt.path}: the search refused pair cores at --max-states "
-                      f"{ks.max_states}, so it could not be resumed to a proof")
-        elif ks.interrupted:
-            save(ks)
+        def fresh() -> KnowledgeSets:
+            return KnowledgeSets(quot, opts.max_states, absorb)
+        if ckpt is not None:
+            return checkpoint.kept_run(ckpt, sc, opts, absorb, fresh, progress, KnowledgeSets)
+        ks = fresh()
+        ks.run(progress)
         return ks
 
     res, _model, _quot, ks = run_compositional(sc, opts, "--knowledge-sets", "knowledge sets", solve)
@@ -625,10 +588,10 @@ def check_knowledge(sc: Scenario, opts: CheckOptions, progress: Progress | None 
 
 
 def prove(sc: Scenario, opts: CheckOptions, progress: Progress | None = None,
-          ckpt: Checkpointing | None = None) -> CheckResult:
+          ckpt: checkpoint.Checkpointing | None = None) -> CheckResult:
     """``fleet check --knowledge-sets``: the proof, decided as ``--pairwise``'s
     (:func:`fleet.assurance.pairwise.decide`: a violating pair transition goes to the explicit search)."""
     return decide(check_knowledge(sc, opts, progress, ckpt=ckpt), sc, opts, progress)
 
 
-__all__ = ["NONE", "AbstractViolation", "Checkpointing", "KnowledgeSets", "check_knowledge", "prove", "validate_knowledge"]
+__all__ = ["NONE", "AbstractViolation", "KnowledgeSets", "check_knowledge", "prove", "validate_knowledge"]

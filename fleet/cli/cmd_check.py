@@ -307,7 +307,7 @@ def _pairwise_line(r: CheckResult) -> str:
 
 
 def _checkpointing(args: argparse.Namespace, instances: list[Scenario], bar: "_Progress"
-                   ) -> knowledge.Checkpointing | None:
+                   ) -> checkpoint.Checkpointing | None:
     """``--checkpoint``/``--resume``, checked before any search: one three-robot instance under
     ``--knowledge-sets``, a checkpoint file that can be written (tried now, not after hours)."""
     if args.checkpoint is None and args.resume is None:
@@ -332,11 +332,11 @@ def _checkpointing(args: argparse.Namespace, instances: list[Scenario], bar: "_P
     resume = Path(args.resume) if args.resume else None
     if resume is not None:
         checkpoint.read_header(resume)  # a missing or foreign file is refused before the model is built
-    return knowledge.Checkpointing(path, 60.0 * args.checkpoint_every, resume, bar.note)
+    return checkpoint.Checkpointing(path, 60.0 * args.checkpoint_every, resume, bar.note)
 
 
 def _run(sc: Scenario, opts: CheckOptions, args: argparse.Namespace, bar: "_Progress",
-         ckpt: knowledge.Checkpointing | None = None) -> CheckResult:
+         ckpt: checkpoint.Checkpointing | None = None) -> CheckResult:
     try:
         if args.pairwise and len(sc.robots) == 3:
             return prove(sc, opts, progress=bar)
@@ -373,7 +373,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def _check_all(args: argparse.Namespace, opts: CheckOptions, instances: list[Scenario], bar: _Progress,
-               ckpt: knowledge.Checkpointing | None = None) -> int:
+               ckpt: checkpoint.Checkpointing | None = None) -> int:
     """Every instance's search, its line, the total and the files asked for; the exit status."""
     results: list[CheckResult] = []
     t0 = time.perf_counter()

@@ -14,7 +14,8 @@ import pytest
 
 from fleet.assurance import checkpoint, knowledge
 from fleet.assurance.check import CheckOptions, Model, suite_scenario
-from fleet.assurance.knowledge import Checkpointing, KnowledgeSets
+from fleet.assurance.checkpoint import Checkpointing
+from fleet.assurance.knowledge import KnowledgeSets
 from fleet.assurance.quotient import Quotient
 from fleet.cli.main import main
 from tests.fleet.assurance.test_interrupt import _default_sigint, _started
