@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import signal
 import sys
@@ -79,11 +80,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", metavar="FILE",
                    help="--knowledge-sets: keep the search in FILE (every --checkpoint-every minutes and when "
                         "stopped by Ctrl-C or SIGTERM), to go on later with --resume FILE")
-    p.add_argument("--checkpoint-every", type=float, default=30.0, metavar="MIN",
+    p.add_argument("--checkpoint-every", type=float, default=None, metavar="MIN",
                    help="minutes between two checkpoints (default 30)")
     p.add_argument("--resume", metavar="FILE",
                    help="--knowledge-sets: go on with the search kept in checkpoint FILE (same instance, "
-                        "options and code; --max-states may be raised)")
+                        "options and code; --max-states may be raised), keeping it in FILE unless "
+                        "--checkpoint names another")
     p.add_argument("--json", action="store_true", help="one JSON object per instance, then a total line")
     p.add_argument("--counterexample", metavar="FILE.mcap", help="write the shortest counterexample as MCAP")
     p.add_argument("--stuck-traces", metavar="DIR",
@@ -309,30 +311,40 @@ def _pairwise_line(r: CheckResult) -> str:
 def _checkpointing(args: argparse.Namespace, instances: list[Scenario], bar: "_Progress"
                    ) -> checkpoint.Checkpointing | None:
     """``--checkpoint``/``--resume``, checked before any search: one three-robot instance under
-    ``--knowledge-sets``, a checkpoint file that can be written (tried now, not after hours)."""
+    ``--knowledge-sets``, a checkpoint file that can be written (tried now, not after hours) and
+    that holds no earlier search unless it is the one resumed.  ``--resume F`` alone keeps
+    checkpointing into F."""
     if args.checkpoint is None and args.resume is None:
+        if args.checkpoint_every is not None:
+            raise UserError("--checkpoint-every", "only with --checkpoint FILE or --resume FILE")
         return None
+    for flag, value in (("--checkpoint", args.checkpoint), ("--resume", args.resume)):
+        if value is not None and not value.strip():
+            raise UserError(flag, "expected a file name, got an empty one")
     flag = "--checkpoint" if args.checkpoint is not None else "--resume"
     if not args.knowledge_sets:
         raise UserError(flag, "only the --knowledge-sets search keeps checkpoints")
     if len(instances) != 1 or len(instances[0].robots) != 3:
         raise UserError(flag, "checkpoints one three-robot instance (--scenario NAME --robots 3), not a suite")
-    if not args.checkpoint_every > 0:
+    every = 30.0 if args.checkpoint_every is None else args.checkpoint_every
+    if not every > 0:
         raise UserError("--checkpoint-every", f"expected minutes > 0, got {args.checkpoint_every}")
-    path = Path(args.checkpoint) if args.checkpoint else None
-    if path is not None:
-        if path.is_dir():
-            raise UserError("--checkpoint", f"{path} is a directory; give a file name")
-        probe = path.with_name(path.name + ".tmp")
-        try:
-            probe.open("ab").close()
-            probe.unlink()
-        except OSError as exc:
-            raise UserError("--checkpoint", f"cannot write {probe}: {exc.strerror or exc}") from None
-    resume = Path(args.resume) if args.resume else None
+    resume = Path(args.resume) if args.resume is not None else None
     if resume is not None:
         checkpoint.read_header(resume)  # a missing or foreign file is refused before the model is built
-    return checkpoint.Checkpointing(path, 60.0 * args.checkpoint_every, resume, bar.note)
+    path = Path(args.checkpoint) if args.checkpoint is not None else resume
+    if path.is_dir():
+        raise UserError("--checkpoint", f"{path} is a directory; give a file name")
+    if path.exists() and (resume is None or path.resolve() != resume.resolve()):
+        raise UserError("--checkpoint", f"{path} exists (an earlier search?): go on with it by --resume {path}, "
+                                        "or remove it to start afresh")
+    probe = path.with_name(f"{path.name}.probe{os.getpid()}")
+    try:
+        probe.open("xb").close()
+        probe.unlink()
+    except OSError as exc:
+        raise UserError("--checkpoint", f"cannot write {probe}: {exc.strerror or exc}") from None
+    return checkpoint.Checkpointing(path, 60.0 * every, resume, bar.note)
 
 
 def _run(sc: Scenario, opts: CheckOptions, args: argparse.Namespace, bar: "_Progress",
