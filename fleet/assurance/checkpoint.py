@@ -316,7 +316,8 @@ def _resumed(ckpt: Checkpointing, expect: dict, sc: Scenario, opts: object, abso
     if not isinstance(ks, cls):
         raise UserError("--resume", f"{ckpt.resume} holds no knowledge-set search")
     held = (replace(ks.m.sc, description="", source=""), options_of(ks.m.opts), ks.absorb)
-    if held != (replace(sc, description="", source=""), options_of(opts), absorb):
+    # the memo after the deliveries applies under reach only (KnowledgeSets: absorb and reach)
+    if held != (replace(sc, description="", source=""), options_of(opts), absorb and ks.m.reach):
         raise UserError("--resume", f"{ckpt.resume} holds a search of another scenario or options than its "
                                     "header says; start afresh")
     try:

@@ -141,15 +141,15 @@ def _refused(capsys: pytest.CaptureFixture[str], argv: list[str], flag: str, wor
     assert flag in err and words in err and "Traceback" not in err, err
 
 
-@pytest.mark.parametrize("merged", [False, True])
+@pytest.mark.parametrize("merged, rule", [(False, "reach"), (True, "reach"), (True, "strict")])
 def test_fleet_check_resumes_a_checkpoint_to_the_proof(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                                       merged: bool) -> None:
-    """``--resume F`` alone: the proof of one run (with and without --merge-timers), and F is
-    kept as the checkpoint (it is not overwritten by a finished search)."""
-    flags = ["--merge-timers"] if merged else []
+                                                       merged: bool, rule: str) -> None:
+    """``--resume F`` alone: the proof of one run (with and without --merge-timers, under both
+    rules), and F is kept as the checkpoint (it is not overwritten by a finished search)."""
+    flags = [*(["--merge-timers"] if merged else []), "--completeness", rule]
     assert main([*ARGS, *flags]) == 0
     one = json.loads(capsys.readouterr().out.splitlines()[0])
-    path = _written(tmp_path, CheckOptions(shield="beta", completeness="reach", liveness=False, merge_timers=merged))
+    path = _written(tmp_path, CheckOptions(shield="beta", completeness=rule, liveness=False, merge_timers=merged))
     before = path.read_bytes()
     assert main([*ARGS, *flags, "--resume", str(path)]) == 0
     out, err = capsys.readouterr()
