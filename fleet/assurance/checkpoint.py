@@ -109,9 +109,9 @@ def options_of(opts: object) -> dict:
 
 
 class _Unpickler(pickle.Unpickler):
-    """Builds only the classes of :data:`CLASSES`, from modules already imported (a module is
-    never imported here: an import may run code), and only the class named, never an attribute
-    path through it."""
+    """Builds only the classes of :data:`CLASSES`, from modules already imported (:func:`load`
+    imports the modules of that list first; a module a pickle names is never imported: an import
+    may run code), and only the class named, never an attribute path through it."""
 
     def find_class(self, module: str, name: str):
         mod = sys.modules.get(module)
@@ -189,6 +189,8 @@ def load(path: Path, expect: Mapping, warn: Callable[[str], None] = lambda _m: N
             _check_seal(f, path)
         else:
             warn(f"{path} is of format 1 (no checksum): its integrity is not checked")
+        for module in sorted({m for m, _name in CLASSES}):
+            importlib.import_module(module)  # our own list, imported by us: the pickle names none
         enabled = gc.isenabled()
         gc.disable()  # 10^7 containers: the collector's passes would dominate the load
         try:

@@ -281,3 +281,16 @@ def test_sigterm_writes_a_checkpoint_that_resumes(tmp_path: Path) -> None:
                            text=True, timeout=600)
     assert again.returncode == 1 and f"resumed {path}: {first['states']} pair cores" in again.stderr, again.stderr
     assert json.loads(again.stdout.splitlines()[0])["states"] == bound
+
+
+def test_a_checkpoint_loads_in_a_fresh_interpreter(tmp_path: Path) -> None:
+    """checkpoint.load imports the modules of the classes it may build itself: a program that
+    imported only fleet.assurance.checkpoint can read a search back."""
+    path = _written(tmp_path)
+    code = ("import sys; from pathlib import Path; from fleet.assurance import checkpoint as c; "
+            "assert 'fleet.assurance.knowledge' not in sys.modules; "
+            f"p = Path({str(path)!r}); h = c.read_header(p); "
+            "_h, ks = c.load(p, {k: h[k] for k in ('method', 'digest', 'instance', 'options', 'absorb')}); "
+            "print(type(ks).__name__, ks.expansions)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.split() == ["KnowledgeSets", "10"], out.stderr
