@@ -297,7 +297,7 @@ def kept_run(ckpt: Checkpointing, sc: Scenario, opts: object, absorb: bool, fres
         ckpt.tell(f"checkpoint {ckpt.path}: {ks.count} pair cores, {len(ks.work)} queued, {size / 2**20:.0f} MiB")
 
     if ckpt.resume is not None:
-        ks = _resumed(ckpt, expect, sc, opts, absorb, cls)
+        ks = _resumed(ckpt, expect, sc, opts, fresh().absorb, cls)
     else:
         ks = fresh()
     ks.run(progress, keep if ckpt.path is not None else None, ckpt.every)
@@ -313,13 +313,14 @@ def kept_run(ckpt: Checkpointing, sc: Scenario, opts: object, absorb: bool, fres
 
 def _resumed(ckpt: Checkpointing, expect: dict, sc: Scenario, opts: object, absorb: bool, cls: type) -> Any:
     """The search of ``ckpt.resume``, checked against this run beyond its header: its own scenario
-    (but the description and source text), options (but the state bound and liveness) and memo."""
+    (but the description and source text), options (but the state bound and liveness) and memo
+    (``absorb``: the setting a fresh search of this run has, so the rule of when the memo applies
+    stays in KnowledgeSets alone)."""
     header, ks = load(ckpt.resume, expect, ckpt.tell)
     if not isinstance(ks, cls):
         raise UserError("--resume", f"{ckpt.resume} holds no knowledge-set search")
     held = (replace(ks.m.sc, description="", source=""), options_of(ks.m.opts), ks.absorb)
-    # the memo after the deliveries applies under reach only (KnowledgeSets: absorb and reach)
-    if held != (replace(sc, description="", source=""), options_of(opts), absorb and ks.m.reach):
+    if held != (replace(sc, description="", source=""), options_of(opts), absorb):
         raise UserError("--resume", f"{ckpt.resume} holds a search of another scenario or options than its "
                                     "header says; start afresh")
     try:
