@@ -196,7 +196,7 @@ class _Know:
     info: Others | PlanKnowledge
     complete: bool                       # strict: a packet from every other robot for k-1
     view: ReachView | None = None
-    waiting_from: Mapping[int, Packet] = field(default_factory=dict)
+    waiting_cells: frozenset[Cell] = frozenset()   # on the path of a robot whose fresh packet says it waits
 
     def informed(self, reason: str) -> bool:
         """Whether a hold may count towards a possible deadlock (strict: complete inbox;
@@ -267,7 +267,7 @@ def _deadlock_suspect(cfg: RobotConfig, st: RobotState, me: State, wanted: Input
     if reason:
         return True
     return (wanted is Input.STAY and not st.trajectory and cfg.controller.at_goal(me)
-            and any(p.waiting and me[0] in p.path for p in know.waiting_from.values()))
+            and me[0] in know.waiting_cells)
 
 
 def _try_avoid(cfg: RobotConfig, st: RobotState, me: State, info: Others | PlanKnowledge,
@@ -363,6 +363,12 @@ def _rejoin_announcement(cfg: RobotConfig, new: RobotState, news: TickNews) -> R
 Received = Mapping[int, Packet] | Iterable[Packet | bytes]
 
 
+def _waiting_cells(fresh: Mapping[int, Packet]) -> frozenset[Cell]:
+    """The cells on the path of every robot whose packet of tick k-1 says it waits: a goal-parked
+    robot on one of them may be in its way (``_deadlock_suspect``)."""
+    return frozenset(c for p in fresh.values() if p.waiting for c in p.path)
+
+
 def receive(cfg: RobotConfig, state: RobotState, received: Received, news: TickNews = NO_NEWS
             ) -> tuple[RobotState, _Know, dict[int, Packet], tuple[tuple[int | None, str], ...]]:
     """Step 1: (state with the updated memory, the tick's knowledge, accepted packets, rejections).
@@ -377,13 +383,29 @@ def receive(cfg: RobotConfig, state: RobotState, received: Received, news: TickN
             ib = assemble_inbox(cfg.robot_id, state.tick, cfg.roster, received)
             inbox, rejected = ib.packets, ib.rejected
         info = knowledge({j: p for j, p in inbox.items() if j in cfg.others})
-        return state, _Know(info, cfg.others <= inbox.keys(), None, inbox), inbox, rejected
+        return state, _Know(info, cfg.others <= inbox.keys(), None, _waiting_cells(inbox)), inbox, rejected
     items = received.values() if isinstance(received, Mapping) else received
     starts = cfg.start_cells
     memory, accepted, rejected = update_memory(cfg.others, starts, state.tick, state.memory, items, news)
     view = reach_view(cfg.grid, cfg.others, state.tick, memory, starts, news)
-    know = _Know(PlanKnowledge(view), view.full, view, view.fresh_packets)
+    know = _Know(PlanKnowledge(view), view.full, view, _waiting_cells(view.fresh_packets))
     return replace(state, memory=memory), know, accepted, rejected
+
+
+def strict_reads(cfg: RobotConfig, state: RobotState, received: Received) -> tuple[Others, bool, frozenset[Cell]]:
+    """What :func:`step` reads of its inbox under ``strict``: (P, P', B, T), whether it is
+    complete, and the cells on waiting robots' paths.
+
+    *Lemma.*  step() reads its inbox only through :func:`receive`, and under ``strict`` receive
+    leaves the state alone and returns the tick's ``_Know`` built from these three (its ``view``
+    is None); the accepted packets and rejections go into the result's ``inbox`` and
+    ``rejected`` unread.  So two inboxes with equal reads give results equal but for those two
+    fields (tested), and ``fleet check --knowledge-sets`` computes step() once per reads, not
+    once per inbox (fleet.assurance.knowledge.KnowledgeSets._compute)."""
+    if cfg.completeness != STRICT:
+        raise ValueError("strict_reads: the robot runs the reach rule, whose reads are its memory")
+    _st, know, _accepted, _rejected = receive(cfg, state, received)
+    return know.info, know.complete, know.waiting_cells
 
 
 def step(cfg: RobotConfig, state: RobotState, inbox: Received, sensed: State,

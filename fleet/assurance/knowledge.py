@@ -44,8 +44,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import replace
-from itertools import product
+from dataclasses import fields, replace
 
 from fleet.assurance import checkpoint
 from fleet.assurance.check import (
@@ -67,6 +66,7 @@ from fleet.assurance.quotient import WHY, Quotient
 from fleet.mission.scenario import Scenario
 from fleet.safety.monitor import Violation, check_tick
 from fleet.wire.errors import UserError
+from robot_agent.step import strict_reads
 
 NONE = -1      # no packet: nothing sent at the previous tick (or withheld after a failed move)
 PAIRS = ((0, 1), (0, 2), (1, 2))
@@ -74,16 +74,26 @@ _MISS = object()
 AUDIT_FIRST = 256   # merged parts re-checked against the plain computation (KnowledgeSets._merged),
 AUDIT_EVERY = 256   # then one in this many
 RESOLVED_MAX = 1 << 20  # the outcome sets KnowledgeSets._resolve keeps before it starts afresh
+ABSORB_MAX = 1 << 22    # the (knowledge, delivery) -> knowledge after kept (_resolve_one): 3 GB uncapped
+                        # at 460,665 pair cores of 2x3-n3 beta reach (29.5 M entries)
 Core = tuple[int, int, int]     # (controller state id without memory, sensed code, packet id or NONE)
 Know = int                      # id of (memory id, monitor row id) in KnowledgeSets.knows
 Bits = int                      # a set of knowledge of one robot and controller state (KnowledgeSets.bit)
 Key = tuple                     # one outcome as the pair tick reads it (see KnowledgeSets._outs)
 
 
+def _successors(o: Key, x: Core) -> tuple[Core, ...]:
+    """The successor cores of one outcome ``o`` of core x: it moved (its packet goes out if it
+    sends), and, if it translates, it stayed instead (the same sensed state, its packet withheld)."""
+    moved = (o[0], o[1], o[2] if o[4] else NONE)
+    return (moved, (o[0], x[1], NONE)) if o[3] else (moved,)
+
+
 class KnowledgeSets:
     """The fixpoint of the pair tick over pair cores with knowledge sets (three robots).
 
-    ``cores[pair][(x_a, x_b)] = [K_a, K_b, depth]``; ``partners[(r, s)][x_r]`` the cores of s seen
+    ``cores[pair][(x_a, x_b)] = [K_a, K_b, depth, K_a expanded, K_b expanded, third packets
+    expanded]``; ``partners[(r, s)][x_r]`` the cores of s seen
     with ``x_r`` (the third packets come from there); a FIFO worklist of pair cores to expand
     again (their knowledge grew, or a new third packet may have appeared).
 
@@ -95,7 +105,8 @@ class KnowledgeSets:
 
     def __init__(self, quot: Quotient, max_states: int | None = None, absorb: bool = True) -> None:
         """``absorb``: under ``reach``, memoise the outcomes on the knowledge after the
-        deliveries (:meth:`_absorbed`); the fixpoint is the same, the work is less."""
+        deliveries (:meth:`_absorbed`), under ``strict`` step() on what it reads of them
+        (:meth:`_strict_outs`); the fixpoint is the same, the work is less."""
         if len(quot.roster) != 3:
             raise UserError("--robots", f"--knowledge-sets checks three robots, got {len(quot.roster)}")
         self.q, self.m = quot, quot.m
@@ -118,18 +129,20 @@ class KnowledgeSets:
         # the memo after the deliveries (see _absorbed, _resolve): (knowledge, delivery) -> the
         # knowledge after the deliveries, and per (robot, core) that knowledge -> its part
         self.absorb = absorb and quot.m.reach
+        self.on_reads = absorb and not quot.m.reach   # under strict: step() memoised on its reads (_strict_outs)
         self._absorb_memo: dict[int, int | None] = {}   # (know << 32) | delivery -> after
         self._afters = _Table()   # knowledge after the deliveries: (memory, monitor row)
         self._after_part: dict[tuple, dict[int, int]] = {}   # (n, core) -> after -> part
         self._met: dict[tuple, Bits] = {}   # (n, state, sensed, delivery) -> the knowledge met there
+        # under strict, step()'s outcomes memoised on what it reads of the delivery (_strict_outs)
+        self._reads = _Table()
+        self._reads_memo: dict[tuple[int, int, int, int], tuple] = {}
+        self.shared = self.shared_audited = 0
         self.parts_computed = 0
         # the audit of merged parts (_merged): the first ones, then a sample through the run
         self.audit_first, self.audit_every = AUDIT_FIRST, AUDIT_EVERY
         self.merges = self.audited = 0
-        self._viol_memo: dict[tuple, list[Violation]] = {}
-        # per pair core: the knowledge of each side expanded, and per third packet the outcomes
-        # of both sides found with the successor knowledge reaching each (see expand)
-        self._done: dict[tuple, list] = {}
+        self._viol_memo: dict[tuple, dict[tuple, list[Violation]]] = {}   # see expand
         self.expansions = self.transitions = self.count = 0
         self.complete = True
         self.interrupted = False     # the progress callback asked to stop
@@ -180,7 +193,7 @@ class KnowledgeSets:
     def held(self) -> dict[tuple[int, int], dict[tuple[Core, Core], tuple[frozenset, frozenset, int]]]:
         """``cores`` with the knowledge sets as frozensets of knowledge ids (for reading)."""
         return {(a, b): {(xa, xb): (frozenset(self.members(a, xa[0], ka)), frozenset(self.members(b, xb[0], kb)), d)
-                         for (xa, xb), (ka, kb, d) in c.items()} for (a, b), c in self.cores.items()}
+                         for (xa, xb), (ka, kb, d, *_expanded) in c.items()} for (a, b), c in self.cores.items()}
 
     def _outs(self, n: int, x: Core, know: Know, got: int) -> list[tuple[Key, Bits]]:
         """Robot index n's outcomes from core x with knowledge ``know`` and delivery ``got``: per
@@ -223,12 +236,48 @@ class KnowledgeSets:
 
     def _compute(self, n: int, x: Core, know: Know, got: int) -> int:
         """The part of robot index n from core x, knowledge ``know`` and delivery ``got``: the
-        real step() over every random branch and the monitor's verdicts (Quotient._part)."""
+        real step() over every random branch and the monitor's verdicts (Quotient._part); under
+        ``strict`` the step() outcomes come from :meth:`_strict_outs`."""
         self.parts_computed += 1
-        p = self.q._part(*self._part_args(n, x, know, got))
+        args = self._part_args(n, x, know, got)
+        outs = self._strict_outs(*args[:4]) if self.on_reads else None
+        p = self.q._part(*args, outs=outs)
         self.m._omemo.clear()   # the model's caches of one step(): never hit again here, the parts are
         self.m._rconc.clear()   # memoised above them (measured: 0 hits, 40 % of the memory at 2,000 pair cores)
         return p
+
+    def _strict_outs(self, n: int, rid: int, scode: int, got: int) -> tuple:
+        """Under ``strict``: robot index n's step() outcomes from robot state ``rid`` sensing
+        ``scode`` with delivery ``got``, memoised on what step() reads of the delivery
+        (:func:`robot_agent.step.strict_reads`: P, P', B, T, completeness and the cells on
+        waiting robots' paths), not on the delivery itself.
+
+        Sound by the lemma of ``strict_reads`` (deliveries with equal reads give equal results
+        but for the accepted and rejected packets, which the search does not read); the
+        monitor's verdicts, which read the packets one by one, are still computed per delivery
+        (Quotient._part).  Measured on 2x3-n3 beta strict at 590,779 pair cores: 3,942,658
+        deliveries met by a robot state, 880,273 distinct reads.  Audited like the merges of
+        the reach memo: the first ``audit_first`` reuses and one in ``audit_every`` after are
+        recomputed from the delivery, and a difference stops the run."""
+        m = self.m
+        st = m._concrete_state(rid, BASE)
+        info, complete, waiting = strict_reads(m.cfgs[m.roster[n]], st, self.q.packets(got))
+        reads = self._reads.add((*(getattr(info, f.name) for f in fields(info)), complete, waiting))
+        key = (n, rid, scode, reads)
+        outs = self._reads_memo.get(key)
+        if outs is None:
+            outs = self._reads_memo[key] = self.q.step_outs(n, rid, scode, got)
+            return outs
+        self.shared += 1
+        every = self.audit_every
+        if self.shared <= self.audit_first or (every and self.shared % every == 0):
+            self.shared_audited += 1
+            if self.q.step_outs(n, rid, scode, got) != outs:
+                raise RuntimeError(
+                    f"--knowledge-sets: robot MR{m.roster[n]}'s step() reads more of its strict inbox than "
+                    "robot_agent.step.strict_reads says (two deliveries with equal reads gave different outcomes), "
+                    "so the memo on the reads is unsound here")
+        return outs
 
     def _absorbed(self, know: Know, got: int) -> int | None:
         """The knowledge after delivery ``got``: (memory, monitor row), interned apart from the
@@ -296,7 +345,7 @@ class KnowledgeSets:
                 self.complete = False
                 self.capped = True   # a core refused: no later run of this search can be complete
                 return
-            ent = self.cores[pair][key] = [0, 0, depth]
+            ent = self.cores[pair][key] = [0, 0, depth, 0, 0, 0]   # held, depth, expanded (see expand)
             self.count += 1
             self._link(pair, xa, xb)
         if ka & ~ent[0] or kb & ~ent[1]:
@@ -335,80 +384,59 @@ class KnowledgeSets:
         """Every resolution of pair core ``key`` with its knowledge and third packets that was not
         expanded before; the successors added, the first violation returned.
 
-        Incremental: per third packet q the outcomes of both sides found so far are kept
-        (``_done``) with the successor knowledge that reaches each; only the knowledge added since
-        is resolved again, and a pair of outcomes is added again only with what it gained (all of
-        it, when one of the two outcomes is new)."""
+        Incremental: the pair core's entry keeps the knowledge of each side expanded and the
+        third packets expanded (a bit per packet id).  A new third packet is resolved with all the
+        knowledge held; an old one only if a side's knowledge grew, and then only the outcomes that
+        the new knowledge reaches, each paired with every outcome of the other side.  Each pair of
+        outcomes is added with all the successor knowledge that reaches it (``add`` keeps only
+        what is new).  The outcomes of the knowledge held are resolved again rather than kept per
+        pair core and third packet (they took 15 KB a pair core, 70 % of the memory, on 2x3-n3
+        beta strict); ``_resolve``'s memo serves most of them."""
         a, b = pair
         k = 3 - a - b
         roster, sdec = self.m.roster, self.m._sdec
         xa, xb = key
-        ka, kb, depth = self.cores[pair][key]
-        done = self._done.get((pair, key))
-        if done is None:
-            done = self._done[(pair, key)] = [0, 0, {}]
-        new_a, new_b = ka & ~done[0], kb & ~done[1]
-        done[0], done[1] = ka, kb
+        ent = self.cores[pair][key]
+        ka, kb, depth, qdone = ent[0], ent[1], ent[2], ent[5]
+        new_a, new_b = ka & ~ent[3], kb & ~ent[4]
+        ent[3], ent[4] = ka, kb
         ia, ib = roster[a], roster[b]
         before = {ia: sdec[xa[1]][0], ib: sdec[xb[1]][0]}
         announced = {ia: self.states.items[xa[0]].announced, ib: self.states.items[xb[0]].announced}
+        vmemo = self._viol_memo.setdefault((pair, xa[1], xb[1], announced[ia], announced[ib]), {})
         for q in self.third_packets(pair, key):
+            qbit = 1 << (q + 1)   # NONE is bit 0
+            old = qdone & qbit
+            if old and not (new_a or new_b):
+                continue
+            qdone |= qbit
+            ent[5] = qdone
             sent = tuple((roster[n], pid) for n, pid in sorted(((a, xa[2]), (b, xb[2]), (k, q))) if pid != NONE)
             dels = self.q._deliveries(sent)
-            seen = done[2].get(q)
-            if seen is None:  # a new third packet: everything held so far, resolved afresh
-                ra = self._resolve(a, xa, ka, dels[a])
-                rb = self._resolve(b, xb, kb, dels[b])
-                da, db = ra, rb
-                done[2][q] = (ra, rb)
-                fresh_a, fresh_b = set(ra), set(rb)
+            ra = self._resolve(a, xa, ka, dels[a])
+            rb = self._resolve(b, xb, kb, dels[b])
+            if not old:
+                pairs = [(oa, ob) for oa in ra for ob in rb]
             else:
-                ra, rb = seen
-                da = self._grow(ra, self._resolve(a, xa, new_a, dels[a]))
-                db = self._grow(rb, self._resolve(b, xb, new_b, dels[b]))
-                fresh_a, fresh_b = da.pop(None, set()), db.pop(None, set())
-            for oa, ob in self._pairs(ra, rb, da, db):
-                ga = ra[oa] if oa in fresh_a or ob in fresh_b else da.get(oa, 0)
-                gb = rb[ob] if oa in fresh_a or ob in fresh_b else db.get(ob, 0)
-                movers = [i for i, o in enumerate((oa, ob)) if o[3]]
-                for bits in product((False, True), repeat=len(movers)):
-                    stayed = {movers[x] for x in range(len(movers)) if bits[x]}
-                    na = (oa[0], xa[1], NONE) if 0 in stayed else (oa[0], oa[1], oa[2] if oa[4] else NONE)
-                    nb = (ob[0], xb[1], NONE) if 1 in stayed else (ob[0], ob[1], ob[2] if ob[4] else NONE)
-                    self.transitions += 1
-                    viols = self._violations(before, announced, (ia, ib), (na, nb), (oa, ob))
-                    if viols:
-                        return viols
-                    self.add(pair, na, nb, ga, gb, depth + 1)
+                da = self._resolve(a, xa, new_a, dels[a]) if new_a else {}
+                db = self._resolve(b, xb, new_b, dels[b]) if new_b else {}
+                pairs = [(oa, ob) for oa in da for ob in rb] + [(oa, ob) for ob in db for oa in ra if oa not in da]
+            sa, sb = {}, {}
+            for oa, ob in pairs:
+                ga, gb = ra[oa], rb[ob]
+                nas = sa.get(oa) or sa.setdefault(oa, _successors(oa, xa))
+                nbs = sb.get(ob) or sb.setdefault(ob, _successors(ob, xb))
+                for na in nas:
+                    for nb in nbs:
+                        self.transitions += 1
+                        vk = (na[1], nb[1], oa[6], ob[6])
+                        viols = vmemo.get(vk)
+                        if viols is None:
+                            viols = vmemo[vk] = self._violations(before, announced, (ia, ib), (na, nb), (oa, ob))
+                        if viols:
+                            return viols
+                        self.add(pair, na, nb, ga, gb, depth + 1)
         return []
-
-    @staticmethod
-    def _grow(held: dict[Key, Bits], more: dict[Key, Bits]) -> dict:
-        """Merge ``more`` into ``held``; return what was gained per outcome, and under ``None``
-        the outcomes that are new."""
-        gained: dict = {None: set()}
-        for o, ks in more.items():
-            h = held.get(o)
-            if h is None:
-                held[o] = gained[o] = ks
-                gained[None].add(o)
-                continue
-            g = ks & ~h
-            if g:
-                held[o] = h | g
-                gained[o] = g
-        return gained
-
-    @staticmethod
-    def _pairs(ra: dict, rb: dict, da: dict, db: dict):
-        """The outcome pairs (oa, ob) with something gained on either side (each once)."""
-        for oa in da:
-            for ob in rb:
-                yield oa, ob
-        for ob in db:
-            for oa in ra:
-                if oa not in da:
-                    yield oa, ob
 
     def _resolve(self, n: int, x: Core, ks: Bits, gots: tuple[int, ...]) -> dict[Key, Bits]:
         """Robot index n's outcomes over its knowledge set ``ks`` and deliveries, each with the
@@ -469,6 +497,8 @@ class KnowledgeSets:
             k = (know << 32) | g
             after = memo.get(k, _MISS)
             if after is _MISS:
+                if len(memo) >= ABSORB_MAX:
+                    memo.clear()   # only a cache: the knowledge after is interned in _afters
                 after = memo[k] = self._absorbed(know, g)
             if after is None:
                 outs = self._outs(n, x, know, g)
@@ -489,13 +519,11 @@ class KnowledgeSets:
         return out
 
     def _violations(self, before, announced, ids, new, outs) -> list[Violation]:
+        """The monitor's violations of one pair transition (memoised in ``expand`` on the pair,
+        the cells before and after, the announcements and the movers' verdicts: all it reads)."""
         after = {ids[0]: self.m._sdec[new[0][1]][0], ids[1]: self.m._sdec[new[1][1]][0]}
         why = {i: WHY[o[6]] for i, o in zip(ids, outs) if after[i] != before[i]}
-        vk = (tuple(before.items()), tuple(after.items()), tuple(announced.items()), tuple(why.items()))
-        hit = self._viol_memo.get(vk)
-        if hit is None:
-            hit = self._viol_memo[vk] = check_tick(BASE, before, after, announced, {}, {}, why)
-        return hit
+        return check_tick(BASE, before, after, announced, {}, {}, why)
 
     def run(self, progress: Progress | None = None, pause: Callable[["KnowledgeSets"], None] | None = None,
             every: float = 0.0) -> None:

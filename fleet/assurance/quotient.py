@@ -203,22 +203,35 @@ class Quotient:
             acc = [a | b for a in acc for b in lst] if len(lst) > 1 else [a | lst[0] for a in acc]
         return acc
 
-    def _part(self, n: int, rid: int, scode: int, gid: int, row: int) -> int:
-        """Robot ``roster[n]``'s part: its step's outcomes and the monitor's verdicts (search frame)."""
+    def _part(self, n: int, rid: int, scode: int, gid: int, row: int, outs: tuple[Out, ...] | None = None) -> int:
+        """Robot ``roster[n]``'s part: its step's outcomes and the monitor's verdicts (search frame).
+        ``outs``: the outcomes of :meth:`step_outs` for these arguments, when the caller has them."""
         from fleet.assurance.check import BASE
         m, i = self.m, self.roster[n]
         st = m._concrete_state(rid, BASE)
         sensed = m._sdec[scode]
-        packets = tuple(m._concrete_packet(pid, BASE) for pid in self._gots.items[gid])
-        got_id = m._got.add(packets)
-        outs = []
-        for o in m._outcomes(i, rid, got_id, st, packets, sensed, NO_NEWS, m._news.add(NO_NEWS), {}, BASE + 1,
-                             False):
-            outs.append(Out(o[0], o[2] >> m._sh_r[i], o[3] >> m._sh_s[i], o[4], o[5], o[7], o[6][0]))
+        packets = self.packets(gid)
+        if outs is None:
+            outs = self.step_outs(n, rid, scode, gid)
         led = self._ledger(i, row, packets)
         why = tuple((c, _why_code(led.why_not(i, c))) for c in sorted({o.cell for o in outs if o.moved}))
         post = self._rows.add(m._clrow(led.mem[i], BASE + 1, {})) if m.reach else 0
         return self._parts.add(Part(scode, sensed[0], st.announced, tuple(outs), why, post))
+
+    def packets(self, gid: int) -> tuple:
+        """The concrete packets (search frame) of delivery ``gid``."""
+        from fleet.assurance.check import BASE
+        return tuple(self.m._concrete_packet(pid, BASE) for pid in self._gots.items[gid])
+
+    def step_outs(self, n: int, rid: int, scode: int, gid: int) -> tuple[Out, ...]:
+        """Robot ``roster[n]``'s distinct outcomes of the real step() over every random branch,
+        from robot state ``rid`` sensing ``scode`` with delivery ``gid`` (search frame)."""
+        from fleet.assurance.check import BASE
+        m, i = self.m, self.roster[n]
+        st, packets = m._concrete_state(rid, BASE), self.packets(gid)
+        outs = m._outcomes(i, rid, m._got.add(packets), st, packets, m._sdec[scode], NO_NEWS, m._news.add(NO_NEWS),
+                           {}, BASE + 1, False)
+        return tuple(Out(o[0], o[2] >> m._sh_r[i], o[3] >> m._sh_s[i], o[4], o[5], o[7], o[6][0]) for o in outs)
 
     def _ledger(self, i: int, row: int, packets):
         """The monitor's Ledger of this tick for robot i alone (as Model._begin builds it)."""

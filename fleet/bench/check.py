@@ -15,7 +15,8 @@ the per-map caches):
 * ``knowledge`` (three-robot instances only): the pairwise knowledge sets of
   :func:`fleet.assurance.knowledge.check_knowledge` (its states are pair cores; safety only);
 * ``knowledge-plain`` (three-robot instances only): the same fixpoint without the memo on the
-  knowledge after the deliveries (``absorb=False``): step() once per knowledge and delivery.
+  knowledge after the deliveries (reach) or on what step() reads of them (strict)
+  (``absorb=False``): step() once per knowledge and delivery.
 
 Per instance and variant: states (classes for the lookahead variants), transitions, edges, depth,
 seconds (the checker's own wall time, :attr:`CheckResult.seconds`: the search, not the liveness

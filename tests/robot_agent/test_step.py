@@ -2,11 +2,15 @@
 from __future__ import annotations
 
 import random
+from dataclasses import replace
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from robot_agent.abstraction import Input
 from robot_agent.grid import GridMap
 from robot_agent.packet import Packet
-from robot_agent.step import ALPHA, BETA, RobotConfig, RobotState, step
+from robot_agent.step import ALPHA, BETA, RobotConfig, RobotState, step, strict_reads
 
 
 class Always(random.Random):
@@ -146,3 +150,61 @@ def test_rng_controls_random_triggering() -> None:
     st = RobotState(tick=1, cell=(1, 1), heading=0, announced=(2, 1))
     assert step(c, st, {2: other}, st.state, Never()).event == ""
     assert step(c, st, {2: other}, st.state, Always()).event == "avoidance"
+
+
+# ----- the lemma of strict_reads: step() reads a strict inbox only through it -----
+_CELLS = [(x, y) for x in range(3) for y in range(2)]
+_SMALL = GridMap.from_rows(["...", "..."])
+
+
+@st.composite
+def _packet(draw, sender: int) -> Packet:
+    cells = st.sampled_from(_CELLS)
+    return Packet(sender, 4, draw(st.integers(0, 9)), draw(cells), draw(st.integers(0, 3)), draw(cells),
+                  tuple(sorted(draw(st.sets(cells, max_size=3)))), tuple(draw(st.lists(cells, max_size=4))),
+                  draw(st.booleans()), draw(st.booleans()))
+
+
+def _disguised(p: Packet, sender: int, heading: int, arrived: bool, seq: int) -> Packet:
+    """Packet p's content said by another sender, with the fields step() does not read changed."""
+    return replace(p, sender=sender, heading=heading, arrived=arrived, seq=seq)
+
+
+@settings(max_examples=300, deadline=None)
+@given(p2=_packet(2), p3=_packet(3), present=st.sampled_from(["both", "2", "3", "none"]),
+       cell=st.sampled_from(_CELLS), heading=st.integers(0, 3), announced=st.sampled_from([None, *_CELLS]),
+       streak=st.integers(0, 3), yielding=st.booleans(), target=st.sampled_from(_CELLS),
+       shield=st.sampled_from([ALPHA, BETA]), seed=st.integers(0, 3), unread=st.tuples(st.integers(0, 3),
+                                                                                        st.booleans(), st.integers(0, 9)))
+def test_two_strict_inboxes_with_equal_reads_give_equal_steps(p2, p3, present, cell, heading, announced, streak,
+                                                              yielding, target, shield, seed, unread) -> None:
+    """robot_agent.step.strict_reads: an inbox whose packets swap senders (both present) or change
+    the fields step() does not read (heading, arrived, seq) has equal reads, and step() gives the
+    same result but for the accepted packets, under every random draw."""
+    c = cfg(_SMALL, 1, target, shield=shield, roster=(1, 2, 3), patience=1)
+    state = RobotState(tick=5, cell=cell, heading=heading, announced=announced, wait_streak=streak,
+                       yielding=yielding)
+    one = {2: p2, 3: p3} if present == "both" else {int(present): {"2": p2, "3": p3}[present]} if present != "none" else {}
+    if present == "both":   # the same contents, each said by the other robot
+        two = {2: _disguised(p3, 2, *unread), 3: _disguised(p2, 3, *unread)}
+    else:
+        two = {s: _disguised(p, s, *unread) for s, p in one.items()}
+    assert strict_reads(c, state, one) == strict_reads(c, state, two)
+    for rng in (Always(), Never(), random.Random(seed)):
+        state_rng = rng.getstate() if type(rng) is random.Random else None
+        a = step(c, state, one, (cell, heading), rng)
+        if state_rng is not None:
+            rng.setstate(state_rng)
+        b = step(c, state, two, (cell, heading), rng)
+        assert replace(a, inbox={}, rejected=()) == replace(b, inbox={}, rejected=())
+
+
+def test_strict_reads_tell_inboxes_apart_where_step_differs() -> None:
+    """The reads are not constant: an inbox that names another robot's cell, or leaves one out,
+    has other reads (and here another step)."""
+    c = cfg(_SMALL, 1, (2, 0), roster=(1, 2, 3))
+    state = RobotState(tick=5, cell=(0, 0), heading=0, announced=(1, 0))
+    free = {2: pkt(2, 4, (2, 1)), 3: pkt(3, 4, (0, 1))}
+    held = {2: pkt(2, 4, (1, 0)), 3: pkt(3, 4, (0, 1))}
+    assert strict_reads(c, state, free) != strict_reads(c, state, held) != strict_reads(c, state, {2: free[2]})
+    assert step(c, state, free, state.state, Never()).applied is not step(c, state, held, state.state, Never()).applied

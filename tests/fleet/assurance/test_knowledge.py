@@ -121,7 +121,7 @@ def test_the_incremental_expansion_reaches_the_same_fixpoint_as_expanding_everyt
                                                                                             knowledge):
     class Full(KnowledgeSets):
         def expand(self, pair, key):
-            self._done.pop((pair, key), None)  # forget what was expanded: every expansion from scratch
+            self.cores[pair][key][3:] = [0, 0, 0]  # forget what was expanded: every expansion from scratch
             return super().expand(pair, key)
 
     opts = CheckOptions(shield=shield, completeness=rule, liveness=False)
@@ -288,6 +288,43 @@ def test_under_strict_nothing_is_memoised_on_the_knowledge_after_the_deliveries(
                                                                               liveness=False))))
     ks.run()
     assert not ks.absorb and not ks._absorb_memo and ks.parts_computed == len(ks.q._pmemo)
+
+
+def _strict_fixpoint_audited(name: str, mutant: str | None = None) -> KnowledgeSets:
+    opts = CheckOptions(shield="beta", completeness="strict", mutant=mutant, liveness=False)
+    with ExitStack() as stack:
+        for p in mutant_patches(mutant):
+            stack.enter_context(p)
+        ks = KnowledgeSets(Quotient(Model(suite_scenario(name, 3), opts)))
+        ks.audit_first, ks.audit_every = 10**9, 1   # recompute every reuse of the memo on the reads
+        ks.run()
+    return ks
+
+
+@pytest.mark.parametrize("name,mutant", [("t-junction", None), ("2x2", None), ("t-junction", "ignore-next"),
+                                         ("2x3", "no-commitment")])
+def test_under_strict_every_reuse_of_the_reads_memo_is_the_plain_step(name, mutant):
+    """The lemma of robot_agent.step.strict_reads where it is used: every delivery whose step()
+    outcomes the memo takes from another delivery with equal reads, recomputed from its own
+    packets with the real (or mutant) step(), gives the same outcomes; and the memo is used (most
+    deliveries share their reads with another)."""
+    ks = _strict_fixpoint_audited(name, mutant)
+    assert ks.complete if mutant is None else (ks.complete or ks.violation is not None)
+    assert ks.shared > 0 and ks.shared_audited == ks.shared
+    assert len(ks._reads_memo) + ks.shared == ks.parts_computed
+
+
+def test_the_reads_audit_stops_a_run_whose_step_reads_more_than_strict_reads_says(monkeypatch):
+    """The audit has teeth: with reads that leave out the others' next cells P', two deliveries
+    that differ in P' share a memo entry, and the recomputation finds step() reading P'."""
+    real = knowledge_mod.strict_reads
+
+    def without_next(cfg, state, received):
+        info, complete, waiting = real(cfg, state, received)
+        return replace(info, next=frozenset()), complete, waiting
+    monkeypatch.setattr(knowledge_mod, "strict_reads", without_next)
+    with pytest.raises(RuntimeError, match="reads more of its strict inbox"):
+        _strict_fixpoint_audited("t-junction")
 
 
 def _concrete_states(m: Model, limit: int) -> list:
