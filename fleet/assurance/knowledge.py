@@ -386,19 +386,18 @@ class KnowledgeSets:
 
         Incremental: the pair core's entry keeps the knowledge of each side expanded and the
         third packets expanded (a bit per packet id).  A new third packet is resolved with all the
-        knowledge held; an old one only if a side's knowledge grew, and then only the outcomes that
-        the new knowledge reaches, each paired with every outcome of the other side.  Each pair of
-        outcomes is added with all the successor knowledge that reaches it (``add`` keeps only
-        what is new).  The outcomes of the knowledge held are resolved again rather than kept per
-        pair core and third packet (they took 15 KB a pair core, 70 % of the memory, on 2x3-n3
-        beta strict); ``_resolve``'s memo serves most of them."""
+        knowledge held; an old one only if a side's knowledge grew, and then only the outcome pairs
+        that gained something (:meth:`_gained_pairs`), against the outcomes of the knowledge
+        expanded before.  Those are resolved again rather than kept per pair core and third
+        packet (they took 15 KB a pair core, 70 % of the memory, on 2x3-n3 beta strict);
+        ``_resolve``'s memo serves most of them."""
         a, b = pair
         k = 3 - a - b
         roster, sdec = self.m.roster, self.m._sdec
         xa, xb = key
         ent = self.cores[pair][key]
-        ka, kb, depth, qdone = ent[0], ent[1], ent[2], ent[5]
-        new_a, new_b = ka & ~ent[3], kb & ~ent[4]
+        ka, kb, depth, qdone, ka0, kb0 = ent[0], ent[1], ent[2], ent[5], ent[3], ent[4]
+        new_a, new_b = ka & ~ka0, kb & ~kb0
         ent[3], ent[4] = ka, kb
         ia, ib = roster[a], roster[b]
         before = {ia: sdec[xa[1]][0], ib: sdec[xb[1]][0]}
@@ -416,14 +415,12 @@ class KnowledgeSets:
             ra = self._resolve(a, xa, ka, dels[a])
             rb = self._resolve(b, xb, kb, dels[b])
             if not old:
-                pairs = [(oa, ob) for oa in ra for ob in rb]
+                pairs = [(oa, ob, ra[oa], rb[ob]) for oa in ra for ob in rb]
             else:
-                da = self._resolve(a, xa, new_a, dels[a]) if new_a else {}
-                db = self._resolve(b, xb, new_b, dels[b]) if new_b else {}
-                pairs = [(oa, ob) for oa in da for ob in rb] + [(oa, ob) for ob in db for oa in ra if oa not in da]
+                pairs = self._gained_pairs(ra, rb, self._resolve(a, xa, ka0, dels[a]) if new_a else ra,
+                                           self._resolve(b, xb, kb0, dels[b]) if new_b else rb)
             sa, sb = {}, {}
-            for oa, ob in pairs:
-                ga, gb = ra[oa], rb[ob]
+            for oa, ob, ga, gb in pairs:
                 nas = sa.get(oa) or sa.setdefault(oa, _successors(oa, xa))
                 nbs = sb.get(ob) or sb.setdefault(ob, _successors(ob, xb))
                 for na in nas:
@@ -437,6 +434,28 @@ class KnowledgeSets:
                             return viols
                         self.add(pair, na, nb, ga, gb, depth + 1)
         return []
+
+    @staticmethod
+    def _gained_pairs(ra: dict[Key, Bits], rb: dict[Key, Bits], ra0: dict[Key, Bits], rb0: dict[Key, Bits]
+                      ) -> list[tuple[Key, Key, Bits, Bits]]:
+        """The outcome pairs of a third packet expanded before, now that the knowledge grew: ``ra``
+        and ``rb`` the outcomes (with the successor knowledge reaching each) of all the knowledge
+        held, ``ra0``, ``rb0`` those of the knowledge expanded before.  Each pair with something
+        gained on either side, once, with what it adds: all of both outcomes' successor knowledge
+        if either outcome is new, else what each gained."""
+        da = {o: g for o, ks in ra.items() if (g := ks & ~ra0.get(o, 0))}
+        db = {o: g for o, ks in rb.items() if (g := ks & ~rb0.get(o, 0))}
+        out = []
+        for oa, ga in da.items():
+            new_a = oa not in ra0
+            for ob, kb in rb.items():
+                out.append((oa, ob, ra[oa], kb) if new_a or ob not in rb0 else (oa, ob, ga, db.get(ob, 0)))
+        for ob, gb in db.items():
+            new_b = ob not in rb0
+            for oa, ka in ra.items():
+                if oa not in da:
+                    out.append((oa, ob, ka, rb[ob]) if new_b else (oa, ob, 0, gb))
+        return out
 
     def _resolve(self, n: int, x: Core, ks: Bits, gots: tuple[int, ...]) -> dict[Key, Bits]:
         """Robot index n's outcomes over its knowledge set ``ks`` and deliveries, each with the
