@@ -138,6 +138,10 @@ class KnowledgeSets:
         self._reads = _Table()
         self._reads_memo: dict[tuple[int, int, int, int], tuple] = {}
         self.shared = self.shared_audited = 0
+        # third packets by what a receiver reads of them (read_class)
+        self.by_class = True
+        self._rep: dict[int, int] = {}
+        self._class_rep: dict = {}
         self.parts_computed = 0
         # the audit of merged parts (_merged): the first ones, then a sample through the run
         self.audit_first, self.audit_every = AUDIT_FIRST, AUDIT_EVERY
@@ -355,7 +359,10 @@ class KnowledgeSets:
 
     def _link(self, pair: tuple[int, int], xa: Core, xb: Core) -> None:
         """Record a new pair core: xb is now a possible third robot for the pair cores of {a, c}
-        holding xa (and xa for those of {b, c} holding xb); queue them for its packet."""
+        holding xa (and xa for those of {b, c} holding xb).  Queue those it gives a new third
+        packet: the ones whose c-side core is seen with it too (:meth:`third_packets`), and whose
+        expansions have not had its packet's class yet (knowledge they gained is queued by
+        :meth:`add`)."""
         a, b = pair
         key = (xa, xb)
         self.partners[(a, b)].setdefault(xa, set()).add(xb)
@@ -363,21 +370,50 @@ class KnowledgeSets:
         self._by_side.setdefault((pair, 0, xa), set()).add(key)
         self._by_side.setdefault((pair, 1, xb), set()).add(key)
         c = 3 - a - b
-        for r, xr, other in ((a, xa, xb), (b, xb, xa)):
+        for r, xr, o, other in ((a, xa, b, xb), (b, xb, a, xa)):
             if other[2] == NONE:
                 continue  # it sends nothing: no new third packet
-            pp = (r, c) if r < c else (c, r)
-            for k2 in tuple(self._by_side.get((pp, 0 if r < c else 1, xr), ())):
-                self._queue(pp, k2)
+            qbit = 1 << (self.read_class(other[2]) + 1)
+            pp, side = ((r, c), 0) if r < c else ((c, r), 1)
+            with_c = self.partners[(o, c)].get(other, ())
+            held = self.cores[pp]
+            for k2 in self._by_side.get((pp, side, xr), ()):
+                if k2[1 - side] in with_c and not held[k2][5] & qbit:
+                    self._queue(pp, k2)
 
     def third_packets(self, pair: tuple[int, int], key: tuple[Core, Core]) -> list[int]:
-        """NONE and the packet of every core of the third robot seen with both sides."""
+        """NONE and the packet of every core of the third robot seen with both sides, one of
+        each class of packets that differ only in what no receiver reads (:meth:`read_class`)."""
         a, b = pair
         k = 3 - a - b
         xa, xb = key
-        with_b = self.partners[(b, k)].get(xb, set())
-        qs = {xk[2] for xk in self.partners[(a, k)].get(xa, ()) if xk[2] != NONE and xk in with_b}
+        with_a, with_b = self.partners[(a, k)].get(xa, set()), self.partners[(b, k)].get(xb, set())
+        if len(with_b) < len(with_a):
+            with_a, with_b = with_b, with_a
+        cls = self.read_class
+        qs = {cls(xk[2]) for xk in with_a if xk[2] != NONE and xk in with_b}
         return [NONE, *sorted(qs)]
+
+    def read_class(self, pid: int) -> int:
+        """The packet that stands for packet ``pid`` as a third robot's: the first one met that
+        differs from it at most in its heading and arrived flag (``pid`` itself with
+        ``by_class`` off).
+
+        Why it is sound: a delivered packet's heading and arrived flag are read neither by
+        step() (robot_agent.step.strict_reads under ``strict``: P, P', B, T, completeness and the
+        waiting robots' paths; under ``reach`` the model erases both already, Model._cpacket) nor
+        by the monitor (``Ledger._absorb`` keeps sender, tick, cell, next cell and blocked set),
+        so a delivery with the stand-in gives the same part, hence the same pair transitions,
+        as one with ``pid``.  The third robot's own core keeps its packet.  Measured on 2x3-n3
+        beta strict (590,779 pair cores): 719 packets in 337 classes, 25.4 third packets a pair
+        core in 12.3 classes."""
+        rep = self._rep.get(pid)
+        if rep is None:
+            if not self.by_class:
+                return pid
+            p = self.m._pk.items[pid]
+            rep = self._rep[pid] = self._class_rep.setdefault(replace(p, heading=0, arrived=False), pid)
+        return rep
 
     # ----- the pair tick -----
     def expand(self, pair: tuple[int, int], key: tuple[Core, Core]) -> list[Violation]:

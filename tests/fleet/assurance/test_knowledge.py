@@ -134,6 +134,25 @@ def test_the_incremental_expansion_reaches_the_same_fixpoint_as_expanding_everyt
     assert inc.transitions < full.transitions
 
 
+@pytest.mark.parametrize("name,rule", [("t-junction", "strict"), ("2x2", "strict"), ("t-junction", "reach")])
+def test_third_packets_by_what_receivers_read_reach_the_same_fixpoint(name, rule):
+    """KnowledgeSets.read_class: expanding one third packet of each class (packets that differ
+    only in heading and arrived flag) instead of every one gives the same fixpoint, content for
+    content, with less work under strict (under reach the model erases both already)."""
+    opts = CheckOptions(shield="beta", completeness=rule, liveness=False)
+    by_class = KnowledgeSets(Quotient(Model(suite_scenario(name, 3), opts)))
+    by_class.run()
+    every = KnowledgeSets(Quotient(Model(suite_scenario(name, 3), opts)))
+    every.by_class = False
+    every.run()
+    assert by_class.complete and every.complete
+    assert _named(by_class) == _named(every) and by_class.knowledge() == every.knowledge()
+    if rule == "strict":
+        assert by_class.transitions < every.transitions and len(set(by_class._rep.values())) < len(by_class._rep)
+    else:
+        assert by_class.transitions == every.transitions
+
+
 def _named(ks: KnowledgeSets) -> dict:
     """The fixpoint by content (ids differ between runs): states, memories, monitor rows."""
     rows = ks.q._rows.items
