@@ -138,8 +138,9 @@ class KnowledgeSets:
         self._reads = _Table()
         self._reads_memo: dict[tuple[int, int, int, int], tuple] = {}
         self.shared = self.shared_audited = 0
-        # third packets by what a receiver reads of them (read_class)
-        self.by_class = True
+        # third packets by what a receiver reads of them (read_class): strict only, as under reach
+        # the delivered packet goes into the memory (with --no-reduce its heading and arrived flag too)
+        self.by_class = not quot.m.reach
         self._rep: dict[int, int] = {}
         self._class_rep: dict = {}
         self.parts_computed = 0
@@ -397,14 +398,17 @@ class KnowledgeSets:
     def read_class(self, pid: int) -> int:
         """The packet that stands for packet ``pid`` as a third robot's: the first one met that
         differs from it at most in its heading and arrived flag (``pid`` itself with
-        ``by_class`` off).
+        ``by_class`` off, as under ``reach``).
 
-        Why it is sound: a delivered packet's heading and arrived flag are read neither by
-        step() (robot_agent.step.strict_reads under ``strict``: P, P', B, T, completeness and the
-        waiting robots' paths; under ``reach`` the model erases both already, Model._cpacket) nor
-        by the monitor (``Ledger._absorb`` keeps sender, tick, cell, next cell and blocked set),
-        so a delivery with the stand-in gives the same part, hence the same pair transitions,
-        as one with ``pid``.  The third robot's own core keeps its packet.  Measured on 2x3-n3
+        Why it is sound under ``strict``: a delivered packet's heading and arrived flag are read
+        neither by step() (robot_agent.step.strict_reads: P, P', B, T, completeness and the
+        waiting robots' paths) nor by the monitor (``Ledger._absorb`` keeps sender, tick, cell,
+        next cell and blocked set), and a strict robot keeps no memory, so a delivery with the
+        stand-in gives the same part, hence the same pair transitions, as one with ``pid``.  The
+        third robot's own core keeps its packet.  Not under ``reach``: there the packet goes into
+        the receiver's memory, and with ``--no-reduce`` its heading and arrived flag with it
+        (the model's reduction erases both, so with it the classes are single packets anyway;
+        a review found the first version dropping memories under ``--no-reduce``: tested).  Measured on 2x3-n3
         beta strict (590,779 pair cores): 719 packets in 337 classes, 25.4 third packets a pair
         core in 12.3 classes."""
         rep = self._rep.get(pid)

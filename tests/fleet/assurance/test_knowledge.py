@@ -141,6 +141,7 @@ def test_third_packets_by_what_receivers_read_reach_the_same_fixpoint(name, rule
     content, with less work under strict (under reach the model erases both already)."""
     opts = CheckOptions(shield="beta", completeness=rule, liveness=False)
     by_class = KnowledgeSets(Quotient(Model(suite_scenario(name, 3), opts)))
+    by_class.by_class = True
     by_class.run()
     every = KnowledgeSets(Quotient(Model(suite_scenario(name, 3), opts)))
     every.by_class = False
@@ -151,6 +152,16 @@ def test_third_packets_by_what_receivers_read_reach_the_same_fixpoint(name, rule
         assert by_class.transitions < every.transitions and len(set(by_class._rep.values())) < len(by_class._rep)
     else:
         assert by_class.transitions == every.transitions
+
+
+def test_under_reach_third_packets_are_not_merged_by_class():
+    """Under reach a delivered packet goes into the receiver's memory, and with --no-reduce its
+    heading and arrived flag with it: expanding one packet of a class would drop the memories of
+    the others (2x2-n3 beta reach --no-reduce: 334 knowledge instead of 346, found by review)."""
+    opts = CheckOptions(shield="beta", completeness="reach", reduce=False, liveness=False)
+    ks = KnowledgeSets(Quotient(Model(suite_scenario("2x2", 3), opts)))
+    ks.run()
+    assert not ks.by_class and ks.complete and ks.knowledge() == 346
 
 
 def _named(ks: KnowledgeSets) -> dict:
